@@ -1,0 +1,31 @@
+"""The typer application that every subcommand module registers itself on."""
+
+import typer
+
+app = typer.Typer(
+    name="dvlo",
+    help=(
+        "DVLO: deep visual-LiDAR odometry (ECCV 2024) in pure PyTorch.\n\n"
+        "Every subcommand reads and writes the KITTI odometry layout. Bad input stops with one line naming the "
+        "file and the problem, and exit code 2."
+    ),
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    rich_markup_mode=None,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        from dvlo import __version__
+
+        typer.echo(f"dvlo {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def root(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
+) -> None:
+    """DVLO: deep visual-LiDAR odometry (ECCV 2024) in pure PyTorch."""

@@ -1,0 +1,53 @@
+"""Geometry: SE(3) and quaternions (torch, with numpy twins), cylindrical and camera projections."""
+
+from dvlo.geometry.projection import (
+    CylindricalGrid,
+    FusionBox,
+    cylindrical_index,
+    cylindrical_pixels,
+    fusion_mask,
+    gather_to_grid,
+    project_to_image,
+    range_image,
+)
+from dvlo.geometry.se3 import (
+    compose_qt,
+    invert_qt,
+    matrix_to_quat,
+    qt_from_se3,
+    quat_conj,
+    quat_inv,
+    quat_mul,
+    quat_normalize,
+    quat_rotate,
+    quat_to_matrix,
+    rotation_angle,
+    se3_from_qt,
+    se3_inverse,
+    transform_points,
+)
+
+__all__ = [
+    "CylindricalGrid",
+    "FusionBox",
+    "compose_qt",
+    "cylindrical_index",
+    "cylindrical_pixels",
+    "fusion_mask",
+    "gather_to_grid",
+    "invert_qt",
+    "matrix_to_quat",
+    "project_to_image",
+    "qt_from_se3",
+    "quat_conj",
+    "quat_inv",
+    "quat_mul",
+    "quat_normalize",
+    "quat_rotate",
+    "quat_to_matrix",
+    "range_image",
+    "rotation_angle",
+    "se3_from_qt",
+    "se3_inverse",
+    "transform_points",
+]

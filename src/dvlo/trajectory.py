@@ -1,0 +1,82 @@
+"""Trajectory files: KITTI (12 numbers a line, 3x4 row-major) and TUM ("t x y z qx qy qz qw").
+
+Both are what evo and the KITTI devkit read. Poses are `[n, 4, 4]` float64 arrays.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from dvlo.errors import DvloInputError
+from dvlo.fileio import write_text_atomic
+from dvlo.geometry import numpy_se3 as se3
+
+
+def read_kitti_poses(path: str | Path) -> np.ndarray:
+    """Read a KITTI poses file; each line must hold 12 finite numbers."""
+    path = Path(path)
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise DvloInputError(path, f"cannot read poses file ({e.__class__.__name__})") from None
+    rows = []
+    for k, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        try:
+            values = [float(v) for v in line.split()]
+        except ValueError:
+            raise DvloInputError(path, f"line {k}: not a number") from None
+        if len(values) != 12:
+            raise DvloInputError(path, f"line {k}: expected 12 numbers, found {len(values)}")
+        rows.append(values)
+    if not rows:
+        raise DvloInputError(path, "no poses in file")
+    arr = np.asarray(rows, dtype=np.float64)
+    if not np.isfinite(arr).all():
+        bad = int(np.argwhere(~np.isfinite(arr).all(axis=1))[0, 0]) + 1
+        raise DvloInputError(path, f"pose {bad}: NaN or inf")
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, :] = arr.reshape(-1, 3, 4)
+    return poses
+
+
+def format_kitti_poses(poses: np.ndarray) -> str:
+    return "".join(" ".join(f"{v:.12e}" for v in T[:3, :].reshape(-1)) + "\n" for T in np.asarray(poses))
+
+
+def write_kitti_poses(path: str | Path, poses: np.ndarray) -> None:
+    write_text_atomic(path, format_kitti_poses(poses))
+
+
+def write_tum_poses(path: str | Path, poses: np.ndarray, times: np.ndarray | None = None) -> None:
+    """TUM format; without timestamps the frame index is used (10 Hz KITTI would be index / 10)."""
+    poses = np.asarray(poses, dtype=np.float64)
+    times = np.arange(len(poses), dtype=np.float64) if times is None else np.asarray(times, dtype=np.float64)
+    q = se3.matrix_to_quat(poses[:, :3, :3])  # (w, x, y, z)
+    lines = [
+        f"{t:.9f} {T[0, 3]:.12e} {T[1, 3]:.12e} {T[2, 3]:.12e} {qq[1]:.12e} {qq[2]:.12e} {qq[3]:.12e} {qq[0]:.12e}\n"
+        for t, T, qq in zip(times, poses, q)
+    ]
+    write_text_atomic(path, "".join(lines))
+
+
+def read_tum_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a TUM file -> (times [n], poses [n, 4, 4]). Lines starting with # are comments."""
+    path = Path(path)
+    rows = []
+    for k, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip() or line.startswith("#"):
+            continue
+        try:
+            values = [float(v) for v in line.split()]
+        except ValueError:
+            raise DvloInputError(path, f"line {k}: not a number") from None
+        if len(values) != 8:
+            raise DvloInputError(path, f"line {k}: expected 8 numbers (t x y z qx qy qz qw), found {len(values)}")
+        rows.append(values)
+    arr = np.asarray(rows, dtype=np.float64)
+    quat = arr[:, [7, 4, 5, 6]]  # -> (w, x, y, z)
+    return arr[:, 0], se3.se3_from_qt(quat, arr[:, 1:4])
