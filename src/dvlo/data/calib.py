@@ -25,11 +25,9 @@ class Calib:
 
     @property
     def Tr_inv(self) -> np.ndarray:
-        R, t = self.Tr[:3, :3], self.Tr[:3, 3]
-        out = np.eye(4)
-        out[:3, :3] = R.T
-        out[:3, 3] = -R.T @ t
-        return out
+        # A general inverse, not [R^T, -R^T t]: KITTI's Tr is printed to ~7 digits and is not exactly rigid
+        # (errors ~1e-7), and the frame conversions must round-trip exactly.
+        return np.linalg.inv(self.Tr)
 
     def cam_to_lidar(self, T_cam: np.ndarray) -> np.ndarray:
         """Camera-frame motion(s) [..., 4, 4] -> LiDAR frame: Tr^-1 · T_cam · Tr (spec evaluation.md, Frames)."""

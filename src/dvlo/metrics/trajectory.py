@@ -1,0 +1,74 @@
+"""Trajectory metrics beside the KITTI segment metric (spec/evaluation.md "Other metrics to report beside it").
+
+- ATE: RMSE of the position error, with and without SE(3) alignment (Umeyama 1991, rotation + translation, no
+  scale), in m.
+- RPE: per-frame (frame i -> i+1) relative translation error in m and rotation error in degrees, mean and median.
+
+float64 numpy; no matplotlib.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dvlo.metrics.kitti import rotation_error
+
+
+def umeyama_se3(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """The rigid T [4, 4] (no scale) minimising sum_i |dst_i - (R src_i + t)|^2 for points [n, 3] (Umeyama 1991)."""
+    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)  # [3]
+    cov = (dst - mu_d).T @ (src - mu_s) / len(src)  # [3, 3]
+    U, _, Vt = np.linalg.svd(cov)
+    # The sign correction keeps R a rotation (det +1) when the best orthogonal fit would be a reflection.
+    S = np.diag([1.0, 1.0, np.sign(np.linalg.det(U) * np.linalg.det(Vt)) or 1.0])
+    R = U @ S @ Vt  # [3, 3]
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = mu_d - R @ mu_s
+    return T
+
+
+def position_errors(gt: np.ndarray, est: np.ndarray, align: bool) -> np.ndarray:
+    """|t(G_i) - t(A E_i)| per frame, in m, with A the Umeyama SE(3) alignment of est onto gt or I.  # [n]"""
+    p_gt, p_est = gt[:, :3, 3], est[:, :3, 3]  # [n, 3]
+    if align:
+        A = umeyama_se3(p_est, p_gt)
+        p_est = p_est @ A[:3, :3].T + A[:3, 3]  # [n, 3]
+    return np.linalg.norm(p_gt - p_est, axis=1)
+
+
+def ate_rmse(gt: np.ndarray, est: np.ndarray, align: bool = True) -> float:
+    """Absolute trajectory error: RMSE of the position error in m, after SE(3) alignment (default) or none."""
+    e = position_errors(np.asarray(gt, np.float64), np.asarray(est, np.float64), align)
+    return float(np.sqrt(np.mean(e**2)))
+
+
+def rpe_errors(gt: np.ndarray, est: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame relative pose errors: translation |t| in m and rotation angle in degrees, each [n-1].
+
+    Err_i = (G_i^-1 G_{i+1})^-1 (E_i^-1 E_{i+1}). General 4x4 inverses, for the reason given in
+    `dvlo.metrics.kitti.kitti_segment_errors`.
+    """
+    gt, est = np.asarray(gt, np.float64), np.asarray(est, np.float64)
+    rel_gt = np.linalg.inv(gt[:-1]) @ gt[1:]  # [n-1, 4, 4]
+    rel_est = np.linalg.inv(est[:-1]) @ est[1:]  # [n-1, 4, 4]
+    err = np.linalg.inv(rel_gt) @ rel_est  # [n-1, 4, 4]
+    return np.linalg.norm(err[:, :3, 3], axis=1), np.degrees(rotation_error(err[:, :3, :3]))
+
+
+@dataclass(frozen=True)
+class RpeStats:
+    trans_mean: float  # mean per-frame translation error, m
+    trans_median: float  # median per-frame translation error, m
+    rot_mean: float  # mean per-frame rotation error, degrees
+    rot_median: float  # median per-frame rotation error, degrees
+
+
+def rpe_stats(gt: np.ndarray, est: np.ndarray) -> RpeStats:
+    """Mean and median of the per-frame RPE; needs at least two poses."""
+    if len(gt) < 2:
+        raise ValueError("RPE needs at least two poses")
+    t, r = rpe_errors(gt, est)
+    return RpeStats(float(np.mean(t)), float(np.median(t)), float(np.mean(r)), float(np.median(r)))

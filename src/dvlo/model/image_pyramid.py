@@ -1,0 +1,97 @@
+"""Image branch: a small four-level convolutional pyramid (spec §3).
+
+Each level is one block of the public code's form:
+
+    conv3x3(stride s) + BN + ReLU, then conv3x3(stride 3 if s == 2 else 2s) + BN + ReLU
+
+With s = (2, 1, 1, 1) the per-level strides are 2·3 = 6, then 1·2 = 2 three times, so a 384×1296 input gives
+
+    l0: 64×216 (/6), l1: 32×108 (/12), l2: 16×54 (/24), l3: 8×27 (/48)
+
+which fold evenly into the Local Fuser's 8×8 / 4×4 / 2×2 / 1×1 regions (8×27 feature pixels per region, spec §4).
+Every conv uses padding 1, so any input size works: each conv maps n -> floor((n - 1) / stride) + 1, e.g.
+376×1241 gives 63×207, 32×104, 16×52, 8×26 (the Local Fuser pads to the fold itself).
+"""
+
+from __future__ import annotations
+
+from torch import Tensor, nn
+
+# The first-conv stride of each block (spec §3). With s = 2 the second conv has stride 3 (total 6), with s = 1 it
+# has stride 2s = 2: these are the strides that turn 384×1296 into 64×216, 32×108, 16×54, 8×27.
+DEFAULT_STRIDES = (2, 1, 1, 1)
+
+
+def _conv_bn_relu(c_in: int, c_out: int, stride: int) -> nn.Sequential:
+    # bias=False: BatchNorm's shift makes a conv bias redundant.
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, kernel_size=3, stride=stride, padding=1, bias=False),
+        nn.BatchNorm2d(c_out),
+        nn.ReLU(inplace=True),
+    )
+
+
+class ImageBlock(nn.Module):
+    """One pyramid level: conv3x3(s)+BN+ReLU, then conv3x3(3 if s == 2 else 2s)+BN+ReLU (spec §3)."""
+
+    def __init__(self, c_in: int, c_out: int, stride: int) -> None:
+        super().__init__()
+        second = 3 if stride == 2 else 2 * stride
+        self.stride = stride * second  # total downsampling of this block
+        self.conv1 = _conv_bn_relu(c_in, c_out, stride)
+        self.conv2 = _conv_bn_relu(c_out, c_out, second)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.conv2(self.conv1(x))  # [B, C_out, H / stride, W / stride] (rounded up)
+
+
+class ImagePyramid(nn.Module):
+    """Four-level image encoder; forward(image [B, 3, Hp, Wp] normalised) -> 4 maps [B, C_l, H_l, W_l]."""
+
+    def __init__(
+        self,
+        channels: tuple[int, ...] = (16, 32, 64, 128),  # output channels per level (spec §3)
+        strides: tuple[int, ...] = DEFAULT_STRIDES,  # first-conv stride of each block (see module docstring)
+        in_channels: int = 3,  # RGB, ImageNet-normalised (spec §1)
+    ) -> None:
+        super().__init__()
+        if len(channels) != len(strides):
+            raise ValueError(f"channels {channels} and strides {strides} must have the same length")
+        c_ins = (in_channels, *channels[:-1])
+        self.blocks = nn.ModuleList(ImageBlock(ci, co, s) for ci, co, s in zip(c_ins, channels, strides))
+        self.channels = tuple(channels)
+
+    @property
+    def total_strides(self) -> tuple[int, ...]:
+        """Cumulative downsampling per level (6, 12, 24, 48 by default)."""
+        out, acc = [], 1
+        for b in self.blocks:
+            acc *= b.stride
+            out.append(acc)
+        return tuple(out)
+
+    def forward(self, image: Tensor) -> list[Tensor]:
+        feats: list[Tensor] = []
+        x = image  # [B, 3, Hp, Wp]
+        for block in self.blocks:
+            x = block(x)  # [B, C_l, H_l, W_l]
+            feats.append(x)
+        return feats
+
+
+def pyramid_shapes(hw: tuple[int, int], strides: tuple[int, ...] = DEFAULT_STRIDES) -> list[tuple[int, int]]:
+    """The (H_l, W_l) of each level for an input of size hw, without running the network."""
+
+    def down(n: int, s: int) -> int:
+        return (n - 1) // s + 1  # conv3x3, padding 1, stride s
+
+    h, w = hw
+    out = []
+    for s in strides:
+        second = 3 if s == 2 else 2 * s
+        h, w = down(down(h, s), second), down(down(w, s), second)
+        out.append((h, w))
+    return out
+
+
+__all__ = ["ImagePyramid", "ImageBlock", "pyramid_shapes", "DEFAULT_STRIDES"]

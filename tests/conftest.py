@@ -1,0 +1,62 @@
+"""Shared test fixtures: the real data in ../shared/data and a CLI runner that sees exit codes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from hypothesis import settings
+
+# The machine is shared and busy: per-example deadlines would only measure load, not correctness.
+settings.register_profile("dvlo", deadline=None, max_examples=60)
+settings.load_profile("dvlo")
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = (REPO / ".." / "shared" / "data").resolve()
+RAW_MINI = SHARED_DATA / "kitti-raw-mini"
+RAW_DATE = RAW_MINI / "2011_09_26"
+RAW_DRIVE = "2011_09_26_drive_0013_sync"
+ODOM_POSES = SHARED_DATA / "kitti-odometry-poses"
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    if not SHARED_DATA.is_dir():
+        pytest.fail(f"real test data not found at {SHARED_DATA} (CI has ../shared/data beside the repo)")
+    return SHARED_DATA
+
+
+@dataclass
+class CliResult:
+    code: int
+    out: str
+    err: str
+
+
+@pytest.fixture
+def run_cli(capsys):
+    """Run `dvlo ARGS...` in-process through the real entry point; returns exit code, stdout, stderr."""
+    from dvlo.cli import main
+
+    def run(*args: str) -> CliResult:
+        capsys.readouterr()
+        try:
+            main([str(a) for a in args])
+            code = 0
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        captured = capsys.readouterr()
+        return CliResult(code, captured.out, captured.err)
+
+    return run
+
+
+def assert_clean_error(result: CliResult, *fragments: str) -> None:
+    """The bad-input contract: exit 2, one line on stderr naming the problem, no traceback."""
+    assert result.code == 2, (result.code, result.out, result.err)
+    lines = [l for l in result.err.strip().splitlines() if l.strip()]
+    assert len(lines) == 1, result.err
+    assert "Traceback" not in result.err
+    for f in fragments:
+        assert f in lines[0], (f, lines[0])

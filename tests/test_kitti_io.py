@@ -1,0 +1,172 @@
+"""KITTI odometry I/O: round trips, lazy loading, `dvlo inspect`, and every bad input it must refuse cleanly."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+from conftest import RAW_DATE, RAW_DRIVE, assert_clean_error
+from dvlo.data.calib import Calib, format_calib, read_calib
+from dvlo.data.kitti import KittiOdometrySequence, KittiOdometryWriter, read_image, read_scan
+from dvlo.errors import DvloInputError, FrameError
+from dvlo.trajectory import read_kitti_poses, read_tum_poses, write_kitti_poses, write_tum_poses
+
+# KITTI sequence 00's P2 and Tr (spec simulator.md).
+P2 = np.array([[718.856, 0, 607.1928, 45.38225], [0, 718.856, 185.2157, -0.1130887], [0, 0, 1, 0.003779761]])
+TR = np.eye(4)
+TR[:3, :] = [
+    [4.276802385584e-04, -9.999672484946e-01, -8.084491683471e-03, -1.198459927713e-02],
+    [-7.210626507497e-03, 8.081198471645e-03, -9.999413164504e-01, -5.403984729748e-02],
+    [9.999738645903e-01, 4.859485810390e-04, -7.206933692422e-03, -2.921968648686e-01],
+]
+CALIB = Calib(P0=P2 * [1, 1, 1, 0], P1=P2 * [1, 1, 1, 0] + [[0, 0, 0, -386.1448], [0, 0, 0, 0], [0, 0, 0, 0]], P2=P2, P3=P2, Tr=TR)
+
+
+@pytest.fixture(scope="session")
+def sequence_template(tmp_path_factory, shared_data):
+    """A 5-frame odometry sequence made of the real raw scans and images (poses: 1 m steps forward)."""
+    root = tmp_path_factory.mktemp("template") / "kitti"
+    writer = KittiOdometryWriter(root, "00")
+    raw = RAW_DATE / RAW_DRIVE
+    for i in range(5):
+        scan = read_scan(raw / "velodyne_points" / "data" / f"{i:010d}.bin")
+        image = read_image(raw / "image_02" / "data" / f"{i:010d}.png")
+        writer.write_frame(i, scan, image)
+    poses = np.tile(np.eye(4), (5, 1, 1))
+    poses[:, 2, 3] = np.arange(5.0)
+    writer.write_meta(CALIB, np.arange(5) * 0.1, poses)
+    return root
+
+
+@pytest.fixture
+def sequence_root(sequence_template, tmp_path):
+    """A fresh copy per test, so each may damage it."""
+    return shutil.copytree(sequence_template, tmp_path / "kitti")
+
+
+def test_round_trip_and_lazy_frames(sequence_root):
+    seq = KittiOdometrySequence(sequence_root, "00")
+    assert len(seq) == 5
+    assert seq.image_size == (375, 1242)  # KITTI raw image size; any size is accepted
+    f = seq[3]
+    assert f.scan.dtype == np.float32 and f.scan.shape[1] == 4 and len(f.scan) > 100_000
+    assert f.image.shape == (375, 1242, 3) and f.image.dtype == np.uint8
+    assert f.time == pytest.approx(0.3)
+    np.testing.assert_allclose(f.pose[2, 3], 3.0)
+    np.testing.assert_allclose(seq.calib.Tr, TR, atol=1e-15)
+    np.testing.assert_allclose(seq.calib.P2, P2, atol=1e-12)
+    # Frames load lazily: nothing but paths until asked.
+    assert not hasattr(seq, "_scans")
+
+
+def test_calib_frame_conversions_round_trip():
+    rng = np.random.default_rng(0)
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rng.normal(size=3) * 0.1).as_matrix()
+    T[:3, 3] = rng.normal(size=3)
+    np.testing.assert_allclose(CALIB.lidar_to_cam(CALIB.cam_to_lidar(T)), T, atol=1e-12)
+    np.testing.assert_allclose(CALIB.Tr_inv @ CALIB.Tr, np.eye(4), atol=1e-12)
+
+
+def test_trajectory_files_round_trip(tmp_path):
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(1)
+    poses = np.tile(np.eye(4), (7, 1, 1))
+    poses[:, :3, :3] = Rotation.from_rotvec(rng.normal(size=(7, 3))).as_matrix()
+    poses[:, :3, 3] = rng.normal(size=(7, 3)) * 100
+    write_kitti_poses(tmp_path / "a.txt", poses)
+    np.testing.assert_allclose(read_kitti_poses(tmp_path / "a.txt"), poses, atol=1e-9)
+    write_tum_poses(tmp_path / "a.tum", poses, np.arange(7) * 0.1)
+    times, back = read_tum_poses(tmp_path / "a.tum")
+    np.testing.assert_allclose(times, np.arange(7) * 0.1)
+    np.testing.assert_allclose(back, poses, atol=1e-9)
+    assert len((tmp_path / "a.txt").read_text().splitlines()[0].split()) == 12
+
+
+def test_inspect_prints_a_summary(sequence_root, run_cli):
+    r = run_cli("inspect", "--data", sequence_root, "--sequence", "00")
+    assert r.code == 0, r.err
+    assert "frames           5" in r.out
+    assert "375x1242" in r.out
+    assert "path length      4.0 m" in r.out
+    # The real scan fills about 73 % of the 64x1800 grid.
+    fill = float(r.out.split("range-image fill")[1].split("%")[0])
+    assert 65 < fill < 80
+
+
+# --- bad input: one line naming the file and the problem, exit 2 ------------------------------------------
+
+
+def _bin(root, i=2):
+    return root / "sequences" / "00" / "velodyne" / f"{i:06d}.bin"
+
+
+@pytest.mark.parametrize(
+    "damage, fragments",
+    [
+        (lambda r: _bin(r).write_bytes(_bin(r).read_bytes()[:-5]), ["000002.bin", "not a multiple of 16"]),
+        (lambda r: _bin(r).write_bytes(b""), ["000002.bin", "empty scan"]),
+        (
+            lambda r: _bin(r).write_bytes(np.array([[1, 2, np.nan, 0], [1, 1, 1, 1]], np.float32).tobytes()),
+            ["000002.bin", "NaN or inf"],
+        ),
+        (
+            lambda r: _bin(r).write_bytes(np.array([[1, 2, 3, 0], [np.inf, 1, 1, 1]], np.float32).tobytes()),
+            ["000002.bin", "point 1 holds NaN or inf"],
+        ),
+        (
+            lambda r: (r / "sequences/00/calib.txt").write_text(
+                "".join(l + "\n" for l in format_calib(CALIB).splitlines() if not l.startswith("P2"))
+            ),
+            ["calib.txt", "missing P2"],
+        ),
+        (
+            lambda r: (r / "sequences/00/calib.txt").write_text(format_calib(CALIB).replace("Tr:", "Tx:")),
+            ["calib.txt", "missing Tr"],
+        ),
+        (lambda r: (r / "sequences/00/image_2/000004.png").unlink(), ["image_2", "4 frames", "5 scans"]),
+        (lambda r: (r / "sequences/00/times.txt").write_text("0\n0.1\n"), ["times.txt", "2 frames"]),
+        (
+            lambda r: (r / "poses/00.txt").write_text("\n".join((r / "poses/00.txt").read_text().splitlines()[:4]) + "\n"),
+            ["poses/00.txt", "4 frames"],
+        ),
+        (
+            lambda r: (r / "poses/00.txt").write_text((r / "poses/00.txt").read_text().replace("0.000000000000e+00\n", "\n", 1)),
+            ["poses/00.txt", "line 1: expected 12 numbers, found 11"],
+        ),
+        (lambda r: (r / "sequences/00/image_2/000001.png").write_bytes(b"\x89PNG broken"), ["000001.png", "unreadable image"]),
+    ],
+    ids=["bin-size", "empty-scan", "nan", "inf", "no-P2", "no-Tr", "image-count", "times-count", "poses-count",
+         "poses-11-numbers", "bad-png"],
+)
+def test_inspect_refuses_bad_input(sequence_root, run_cli, damage, fragments):
+    damage(sequence_root)
+    r = run_cli("inspect", "--data", sequence_root, "--sequence", "00")
+    assert_clean_error(r, *fragments)
+
+
+def test_bad_frame_names_the_frame(sequence_root):
+    _bin(sequence_root, 3).write_bytes(b"\0" * 17)
+    seq = KittiOdometrySequence(sequence_root, "00")
+    with pytest.raises(FrameError, match="frame 3: size 17 bytes"):
+        seq.scan(3)
+    with pytest.raises(DvloInputError):
+        seq[3]
+
+
+def test_missing_sequence(tmp_path, run_cli):
+    assert_clean_error(run_cli("inspect", "--data", tmp_path, "--sequence", "07"), "sequences/07", "not found")
+
+
+def test_calib_extra_keys_and_bad_numbers(tmp_path):
+    p = tmp_path / "calib.txt"
+    p.write_text(format_calib(CALIB) + "Tr_imu_velo: 1 2 3\n")
+    assert read_calib(p).Tr.shape == (4, 4)  # unknown keys are ignored
+    p.write_text(format_calib(CALIB).replace("P3: ", "P3: 1 2 "))
+    with pytest.raises(DvloInputError, match="P3 needs 12 numbers, found 14"):
+        read_calib(p)
