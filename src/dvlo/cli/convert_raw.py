@@ -39,7 +39,9 @@ def convert_raw_cmd(
     drive: str = typer.Argument(..., help="Drive folder inside DATE_DIR (2011_09_26_drive_0013_sync) or its number."),
     out: Path = typer.Argument(..., help="KITTI odometry root to write (sequences/XX/..., poses/XX.txt)."),
     sequence: str = typer.Option(..., "--sequence", help="Sequence name to write, e.g. 13."),
-    frames: str | None = typer.Option(None, "--frames", help="Frame range A:B of the drive (B exclusive); all by default."),
+    frames: str | None = typer.Option(
+        None, "--frames", help="Frame range A:B of the drive (B exclusive); all by default."
+    ),
 ) -> None:
     """Convert a KITTI raw drive into the KITTI odometry layout: velodyne/, image_2/, calib.txt, times.txt and
     OXTS-derived cam0 poses in poses/XX.txt (pose 0 = I).
@@ -56,6 +58,8 @@ def convert_raw_cmd(
 
     if not _SEQUENCE.match(sequence):
         raise typer.BadParameter(f"{sequence!r}: use letters, digits, '_' or '-' (e.g. 13)", param_hint="--sequence")
+    if out.exists() and not out.is_dir():
+        raise DvloInputError(out, "output exists and is not a folder")
     raw = KittiRawDrive(date_dir, drive)  # checks calibration, OXTS, timestamps and counts before writing
     start, stop = parse_frames(frames, len(raw), raw.dir)
     poses = raw.poses_for(start, stop)  # [n, 4, 4], relative to frame `start`
@@ -73,10 +77,10 @@ def convert_raw_cmd(
                                  f"{expected_hw[0]}x{expected_hw[1]}")
             write_scan(writer.dir / "velodyne" / f"{k:06d}.bin", scan)
             png = raw.image_paths[i].read_bytes()
-            if png.startswith(b"\x89PNG\r\n\x1a\n") and _is_rgb8(raw.image_paths[i]):
+            if png.startswith(b"\x89PNG\r\n\x1a\n") and _is_rgb(raw.image_paths[i]):
                 write_bytes_atomic(writer.dir / "image_2" / f"{k:06d}.png", png)  # already an RGB PNG: copy bytes
             else:
-                write_image(writer.dir / "image_2" / f"{k:06d}.png", image)  # grey/RGBA/16-bit: re-encode as RGB
+                write_image(writer.dir / "image_2" / f"{k:06d}.png", image)  # grey/RGBA/palette: re-encode as RGB
         writer.write_meta(raw.calib, times, poses)
 
     seq_dir = out / "sequences" / sequence
@@ -85,8 +89,8 @@ def convert_raw_cmd(
     typer.echo("  note: raw scans are not motion-compensated (no de-skewing was applied)")
 
 
-def _is_rgb8(path: Path) -> bool:
-    """True when the PNG is 8-bit RGB (header only), i.e. already what image_2 holds."""
+def _is_rgb(path: Path) -> bool:
+    """True when the PNG is RGB (header only), i.e. already what image_2 holds."""
     from PIL import Image
 
     with Image.open(path) as im:

@@ -19,12 +19,20 @@ from dvlo.errors import DvloInputError
 )
 def evaluate_cmd(
     gt: list[Path] = typer.Option(
-        ..., "--gt", help="Ground-truth KITTI poses file (camera 0, 12 numbers a line). Repeat, once per --est."
+        ...,
+        "--gt",
+        metavar="GT.txt",
+        help="Ground-truth KITTI poses file (camera 0, 12 numbers a line). Repeat, once per --est.",
     ),
     est: list[Path] = typer.Option(
-        ..., "--est", help="Estimated KITTI poses file, same length as its --gt. Its stem names the sequence."
+        ...,
+        "--est",
+        metavar="EST.txt",
+        help="Estimated KITTI poses file, same length as its --gt. Its stem names the sequence.",
     ),
-    out: Path = typer.Option(..., "--out", help="Output folder: metrics.json and NAME.png per sequence."),
+    out: Path = typer.Option(
+        ..., "--out", metavar="DIR", help="Output folder: metrics.json and NAME.png per sequence."
+    ),
     tum: bool = typer.Option(False, "--tum", help="Also write each estimate as DIR/NAME.tum.txt (TUM format)."),
 ) -> None:
     """Evaluate estimated trajectories against ground truth, as the KITTI devkit does.

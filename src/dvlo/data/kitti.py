@@ -93,7 +93,8 @@ def read_times(path: str | Path) -> np.ndarray:
 
 
 def write_times(path: str | Path, times: np.ndarray) -> None:
-    write_text_atomic(path, "".join(f"{t:.6e}\n" for t in np.asarray(times)))
+    # KITTI writes %e (7 digits); 10 keep sub-microsecond resolution over hours of recording.
+    write_text_atomic(path, "".join(f"{t:.9e}\n" for t in np.asarray(times)))
 
 
 class KittiOdometrySequence:

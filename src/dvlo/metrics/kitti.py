@@ -18,13 +18,25 @@ SEGMENT_LENGTHS = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
 COL_FIRST, COL_LENGTH, COL_T_ERR, COL_R_ERR = 0, 1, 2, 3
 
 
-def check_pair(gt: np.ndarray, est: np.ndarray, est_path=None) -> tuple[np.ndarray, np.ndarray]:
-    """Both trajectories as float64 [n, 4, 4]; refuse different lengths (spec: "refuse otherwise")."""
+def check_pair(
+    gt: np.ndarray, est: np.ndarray, est_path=None, gt_path=None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Both trajectories as float64 [n, 4, 4]; refuse different lengths (spec: "refuse otherwise").
+
+    Also refuses poses whose 3x3 part is not (nearly) a rotation: the metric inverts every pose, and a singular or
+    mirrored matrix means a broken file, not a large error.
+    """
     gt = np.asarray(gt, dtype=np.float64)
     est = np.asarray(est, dtype=np.float64)
-    for name, a in (("ground truth", gt), ("estimate", est)):
+    for name, a, path in (("ground truth", gt, gt_path), ("estimate", est, est_path)):
         if a.ndim != 3 or a.shape[1:] != (4, 4):
-            raise DvloInputError(est_path, f"{name} poses must be [n, 4, 4], got {list(a.shape)}")
+            raise DvloInputError(path, f"{name} poses must be [n, 4, 4], got {list(a.shape)}")
+        det = np.linalg.det(a[:, :3, :3])  # [n]
+        bad = np.flatnonzero(~(np.abs(det - 1.0) < 1e-2))
+        if len(bad):
+            raise DvloInputError(
+                path, f"{name} pose {bad[0] + 1}: the 3x3 part is not a rotation (determinant {det[bad[0]]:.6g})"
+            )
     if len(gt) != len(est):
         raise DvloInputError(
             est_path, f"estimate has {len(est)} poses but the ground truth has {len(gt)}: they must be the same length"

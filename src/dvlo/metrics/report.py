@@ -159,28 +159,34 @@ def format_table(metrics: dict) -> str:
     rows = []
 
     def row(name: str, d: dict) -> list[str]:
-        return [name, str(d.get("frames", "")), f"{d['path_length']:.1f}" if "path_length" in d else "",
-                str(d.get("segments", "")), _cell(d["t_rel"], 2), _cell(d["r_rel"], 2), _cell(d["ate_rmse"], 3),
-                _cell(d["ate_rmse_unaligned"], 3), _cell(d["rpe_trans_mean"], 3), _cell(d["rpe_rot_mean"], 3)]  # fmt: skip
+        # "mean" has no frames / path / segments of its own: those cells stay empty.
+        path = f"{d['path_length']:.1f}" if "path_length" in d else ""
+        counts = [str(d.get("frames", "")), path, str(d.get("segments", ""))]
+        values = [_cell(d[k], 2) for k in ("t_rel", "r_rel")]
+        values += [_cell(d[k], 3) for k in ("ate_rmse", "ate_rmse_unaligned", "rpe_trans_mean", "rpe_rot_mean")]
+        return [name, *counts, *values]
 
-    notes = []
+    notes, row_notes = [], []
     for name, d in metrics["sequences"].items():
         rows.append(row(name, d))
-        if d["segments"] == 0:
-            notes.append(f"{name}: {no_segments_note(d['path_length'])}; t_rel and r_rel are undefined")
+        # spec: a sequence under 100 m has no segments: say so in its row rather than print NaN.
+        row_notes.append(f"  {no_segments_note(d['path_length'])}" if d["segments"] == 0 else "")
     mean, pooled = metrics["mean"], metrics["pooled"]
     if len(metrics["sequences"]) > 1:
         rows.append(row(f"mean ({mean['sequences_used']}/{mean['sequences_total']})", mean))
         rows.append(row(f"pooled ({pooled['sequences_used']}/{pooled['sequences_total']})", pooled))
+        row_notes += ["", ""]
         used, total = mean["sequences_used"], mean["sequences_total"]
         if used < total:
             notes.append(f"mean and pooled t_rel / r_rel use the {used} of {total} sequences that have segments")
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
     lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
              for r in [header, *rows]]  # fmt: skip
-    lines.insert(1, "-" * len(lines[0]))
+    lines = [lines[0]] + [line + note for line, note in zip(lines[1:], row_notes)]
+    rule = "-" * len(lines[0])
+    lines.insert(1, rule)
     if len(metrics["sequences"]) > 1:
-        lines.insert(len(lines) - 2, "-" * len(lines[0]))
+        lines.insert(len(lines) - 2, rule)
     lines.append("RPE: per-frame mean; mean = plain mean over sequences, pooled = over all segments / frames")
     return "\n".join(lines + notes)
 
@@ -234,7 +240,7 @@ def load_pairs(
         raise DvloInputError(None, "nothing to evaluate: give at least one --gt GT.txt --est EST.txt pair")
     est_stems = [Path(p).stem for p in est_paths]
     names = [
-        Path(g).stem if est_stems.count(e.stem) > 1 else e.stem for g, e in zip(map(Path, gt_paths), map(Path, est_paths))
+        Path(g).stem if est_stems.count(Path(e).stem) > 1 else Path(e).stem for g, e in zip(gt_paths, est_paths)
     ]
     for k, name in enumerate(names):
         if names.index(name) != k:
@@ -251,7 +257,7 @@ def load_pairs(
             if not p.is_file():
                 raise DvloInputError(p, "no such file" if not p.exists() else "not a file")
         gt, est = read_kitti_poses(g), read_kitti_poses(e)
-        kitti.check_pair(gt, est, e)
+        kitti.check_pair(gt, est, e, g)
         if len(gt) < 2:
             raise DvloInputError(e, f"needs at least 2 poses to evaluate, found {len(gt)}")
         pairs[name], sources[name] = (gt, est), e

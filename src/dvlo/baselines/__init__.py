@@ -1,0 +1,1 @@
+"""Classical baselines that run beside DVLO on the same scans."""

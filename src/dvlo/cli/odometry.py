@@ -1,0 +1,54 @@
+"""`dvlo odometry`: run DVLO or KISS-ICP over a whole sequence, write the trajectory, evaluate if GT exists."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from dvlo.cli.app import app
+
+
+@app.command(
+    "odometry",
+    epilog=(
+        "Examples:\n\n"
+        "  dvlo odometry --data data/sim --sequence 09 --out out/odo\n\n"
+        "  dvlo odometry --data data/sim --sequence 09 --out out/kiss --method kiss-icp"
+    ),
+)
+def odometry_cmd(
+    data: Path = typer.Option(..., "--data", help="KITTI odometry root."),
+    sequence: str = typer.Option(..., "--sequence", help="Sequence name, e.g. 09."),
+    out: Path = typer.Option(..., "--out", help="Output folder: XX.txt (KITTI, cam0), timing.json, metrics."),
+    checkpoint: Path = typer.Option(
+        None, "--checkpoint", help="DVLO checkpoint; default: the one shipped in the repository."
+    ),
+    method: str = typer.Option("dvlo", "--method", help="dvlo or kiss-icp."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    frames: int = typer.Option(None, "--frames", help="Only the first N frames."),
+) -> None:
+    """Stream a sequence through the odometry, write DIR/XX.txt and DIR/timing.json, evaluate against GT."""
+    from dvlo.data.kitti import KittiOdometrySequence
+    from dvlo.errors import DvloInputError
+    from dvlo.metrics.report import evaluate_trajectories, format_table
+    from dvlo.pipeline import make_odometry, run_sequence, write_run
+
+    if method not in ("dvlo", "kiss-icp"):
+        raise DvloInputError(None, f"--method must be dvlo or kiss-icp, not {method!r}")
+    seq = KittiOdometrySequence(data, sequence)  # load: validates the layout before any work
+    if method == "dvlo" and checkpoint is None:
+        from dvlo.checkpoint import shipped_checkpoint
+
+        checkpoint = shipped_checkpoint()
+    odo = make_odometry(method, seq.calib, checkpoint, device)
+    run = run_sequence(seq, odo, method, device, frames)  # run
+    path = write_run(run, out)  # write poses
+    timing = run.timing()
+    typer.echo(f"wrote {path} ({len(run.poses_cam0)} poses); {timing['ms_per_frame_median']:.1f} ms/frame median "
+               f"on {device}, {timing['threads']} threads")
+    if seq.poses is not None:  # evaluate, write results
+        gt = seq.poses[: len(run.poses_cam0)]
+        metrics = evaluate_trajectories({sequence: (gt, run.poses_cam0)}, out, label=method)
+        typer.echo(format_table(metrics))
+        typer.echo(f"metrics: {out / 'metrics.json'}, plot: {out / (sequence + '.png')}")

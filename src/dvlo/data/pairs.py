@@ -1,0 +1,124 @@
+"""Training pairs (i, i−1) over odometry sequences, with ground truth in the LiDAR frame and the paper's
+augmentation (spec architecture.md §7).
+
+Convention: frame i is f1 (the source), frame i−1 is f2 (the target); `T_gt` maps LiDAR points of frame i into
+LiDAR frame i−1: T_gt = Tr⁻¹ (P_{i−1}⁻¹ P_i) Tr. Frame 0 pairs with itself at the identity.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dvlo.data.kitti import KittiOdometrySequence
+from dvlo.errors import DvloInputError
+from dvlo.geometry import numpy_se3 as se3
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """Rigid augmentation of one randomly chosen frame of a pair (spec §7). Angles are in units of π/4."""
+
+    enabled: bool = True
+    roll_pitch_sigma: float = 0.01  # clip(N(0, σ), ±clip)·π/4
+    roll_pitch_clip: float = 0.02
+    yaw_sigma: float = 0.05
+    yaw_clip: float = 0.1
+    t_sigma: tuple[float, float, float] = (0.5, 0.1, 0.05)  # x, y, z in m
+    t_clip: tuple[float, float, float] = (1.0, 0.2, 0.15)
+
+
+def sample_augmentation(rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
+    """A random 4x4 rigid transform, rotation composed as R = Rx·Ry·Rz (spec §7)."""
+    rp = np.clip(rng.normal(0.0, cfg.roll_pitch_sigma, 2), -cfg.roll_pitch_clip, cfg.roll_pitch_clip) * np.pi / 4
+    yaw = float(np.clip(rng.normal(0.0, cfg.yaw_sigma), -cfg.yaw_clip, cfg.yaw_clip)) * np.pi / 4
+    t = np.clip(rng.normal(0.0, cfg.t_sigma), -np.asarray(cfg.t_clip), cfg.t_clip)
+    return se3.se3(se3.rot_x(rp[0]) @ se3.rot_y(rp[1]) @ se3.rot_z(yaw), t)
+
+
+def transform(T: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    return (xyz @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+
+
+@dataclass
+class PairSample:
+    """One training / evaluation pair. Points are float32 LiDAR-frame xyz; images HxWx3 uint8."""
+
+    xyz1: np.ndarray  # [N1, 3] frame i (f1, source), possibly augmented
+    xyz2: np.ndarray  # [N2, 3] frame i−1 (f2, target), possibly augmented
+    # The unaugmented points, from which point-to-pixel coordinates are computed (spec §7: images are not
+    # augmented geometrically, so the camera projection must use the points as recorded).
+    xyz1_cam_src: np.ndarray  # [N1, 3]
+    xyz2_cam_src: np.ndarray  # [N2, 3]
+    image1: np.ndarray  # [H1, W1, 3]
+    image2: np.ndarray  # [H2, W2, 3]
+    P2: np.ndarray  # [3, 4]
+    Tr: np.ndarray  # [4, 4] velodyne -> cam0
+    T_gt: np.ndarray  # [4, 4] float64, maps f1 points into f2's frame
+    sequence: str = ""
+    index: int = 0  # i
+    meta: dict = field(default_factory=dict)
+
+
+class OdometryPairs:
+    """Pairs (i, i−1) of one or more sequences, in a flat index. Map-style: works with torch's DataLoader."""
+
+    def __init__(
+        self,
+        sequences: list[KittiOdometrySequence],
+        augment: AugmentConfig | None = None,
+        seed: int = 0,
+    ):
+        for seq in sequences:
+            if seq.poses is None:
+                raise DvloInputError(seq.poses_path, "training needs ground-truth poses, and this file is missing")
+        self.sequences = sequences
+        self.augment = augment if augment is not None and augment.enabled else None
+        self.seed = seed
+        self.epoch = 0  # set by the trainer so augmentation differs per epoch yet stays reproducible
+        self.index = [(s, i) for s, seq in enumerate(sequences) for i in range(len(seq))]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def ground_truth(self, s: int, i: int) -> np.ndarray:
+        seq = self.sequences[s]
+        j = max(i - 1, 0)
+        T_cam = np.linalg.inv(seq.poses[j]) @ seq.poses[i]
+        return seq.calib.cam_to_lidar(T_cam)
+
+    def __getitem__(self, k: int) -> PairSample:
+        s, i = self.index[k]
+        seq = self.sequences[s]
+        j = max(i - 1, 0)
+        xyz1 = seq.scan(i)[:, :3]
+        xyz2 = xyz1 if j == i else seq.scan(j)[:, :3]
+        image1 = seq.image(i)
+        image2 = image1 if j == i else seq.image(j)
+        T_gt = self.ground_truth(s, i)
+        a1, a2 = xyz1, xyz2
+        if self.augment is not None:
+            # One generator per (seed, epoch, sample): the same sample gets the same augmentation on resume and
+            # in every DataLoader worker layout.
+            rng = np.random.default_rng((self.seed, self.epoch, k))
+            T_aug = sample_augmentation(rng, self.augment)
+            if rng.random() < 0.5:  # augment f2: its points move by T_aug, so T_gt <- T_aug · T_gt
+                a2 = transform(T_aug, xyz2)
+                T_gt = T_aug @ T_gt
+            else:  # augment f1: T_gt <- T_gt · T_aug⁻¹
+                a1 = transform(T_aug, xyz1)
+                T_gt = T_gt @ np.linalg.inv(T_aug)
+        return PairSample(
+            xyz1=np.ascontiguousarray(a1),
+            xyz2=np.ascontiguousarray(a2),
+            xyz1_cam_src=xyz1,
+            xyz2_cam_src=xyz2,
+            image1=image1,
+            image2=image2,
+            P2=seq.calib.P2,
+            Tr=seq.calib.Tr,
+            T_gt=T_gt,
+            sequence=seq.name,
+            index=i,
+        )

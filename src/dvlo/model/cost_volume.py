@@ -1,0 +1,104 @@
+"""Attentive two-stage cost volume (spec architecture.md §6; PWCLO-Net's design, on grids).
+
+Stage 1, f1 -> f2: each f1 point takes its K_q nearest f2 points (exact kNN inside a window of the f2 grid centred
+at the same pixel), builds the 10-d geometry [p, q, q − p, |q − p|], and forms
+    h = MLP[128, 64, 64]([geo, f1_p, f2_q]),   w = softmax_K(MLP[128, 64]([FC(geo), h])),   e_p = Σ_K w ⊙ h.
+Stage 2, within f1: K = 4 random neighbours in a 3×5 window of the f1 grid, weights from
+MLP[128, 64]([FC(geo), f1_p, e_nbr]) and output Σ_K w ⊙ e_nbr (64 channels).
+
+Difference from the public code (noted as the spec asks): the stage-1 window wraps its columns, like every other
+window here (the public kNN kernel did not wrap and capped the distance at 100 m; a 360° sensor has no seam).
+Invalid slots are set to −inf before each softmax; a centre with no valid slot gets a zero embedding.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from dvlo.model.neighbors import gather_points, select_knn, select_random_k, window_candidates, window_table
+from dvlo.model.set_conv import PointLevel, shared_mlp
+
+
+def masked_softmax(logits: Tensor, ok: Tensor) -> Tensor:
+    """Softmax over K of `[B, C, K, L]` with slots ok `[B, K, L]` False excluded; all-zero weights if none is ok.
+
+    A finite fill (not −inf) keeps an empty neighbourhood from producing 0/0 = NaN in forward and backward.
+    """
+    w = logits.masked_fill(~ok[:, None], torch.finfo(logits.dtype).min).softmax(2)  # [B, C, K, L]
+    return w * ok[:, None].to(w.dtype)
+
+
+def geometry(p: Tensor, q: Tensor) -> Tensor:
+    """The 10-d vector [p, q, q − p, |q − p|] of centre p `[B, 3, L]` and neighbours q `[B, 3, K, L]`."""
+    p = p[:, :, None].expand_as(q)  # [B, 3, K, L]
+    d = q - p
+    # sqrt of a clamped square: |0| appears (the centre itself) and sqrt'(0) would be inf.
+    dist = d.square().sum(1, keepdim=True).clamp_min(1e-12).sqrt()  # [B, 1, K, L]
+    return torch.cat((p, q, d, dist), 1)  # [B, 10, K, L]
+
+
+class AttentiveCostVolume(nn.Module):
+    """Cost volume between f1 and f2 on the same H×W grid: `[B, C1, H, W]`, `[B, C2, H, W]` -> `[B, 64, H, W]`."""
+
+    def __init__(
+        self,
+        f1_ch: int,
+        f2_ch: int,
+        window: tuple[int, int],  # stage-1 window in the f2 grid (spec §6 table)
+        k: int,  # K_q nearest f2 points
+        mlp: tuple[int, ...] = (128, 64, 64),
+        attn_mlp: tuple[int, ...] = (128, 64),
+        stage2_window: tuple[int, int] = (3, 5),
+        stage2_k: int = 4,
+        stage2_radius: float = 4.5,
+        seed: int = 0,
+    ):
+        super().__init__()
+        if attn_mlp[-1] != mlp[-1]:
+            raise ValueError(f"attention width {attn_mlp[-1]} must equal the cost width {mlp[-1]} (per-channel w)")
+        self.window, self.k, self.seed = window, k, seed
+        self.stage2_window, self.stage2_k, self.stage2_radius = stage2_window, stage2_k, stage2_radius
+        self.out_ch = mlp[-1]
+        geo_ch = attn_mlp[-1]
+        self.h_mlp = shared_mlp(10 + f1_ch + f2_ch, mlp)  # h = MLP[128,64,64]([geo, f1_p, f2_q])
+        self.geo1 = shared_mlp(10, (geo_ch,))  # FC(geo) -> 64
+        self.attn1 = shared_mlp(geo_ch + mlp[-1], attn_mlp)  # MLP[128,64]([FC(geo), h])
+        self.geo2 = shared_mlp(10, (geo_ch,))
+        self.attn2 = shared_mlp(geo_ch + f1_ch + mlp[-1], attn_mlp)  # MLP[128,64]([FC(geo), f1_p, e_nbr])
+
+    def forward(self, f1: PointLevel, f2: PointLevel) -> Tensor:
+        B, C1, H, W = f1.feat.shape
+        L = H * W
+        p1 = f1.xyz.reshape(B, 3, L)  # [B, 3, L]
+        v1 = f1.valid.reshape(B, L)
+        feat1 = f1.feat.reshape(B, C1, L)  # [B, C1, L]
+
+        # Stage 1: K_q nearest f2 points in the window, attention over them.
+        table = window_table((H, W), (H, W), self.window, device=p1.device)  # [S, L]
+        win = window_candidates(f2.xyz.reshape(B, 3, L), f2.valid.reshape(B, L), p1, table)
+        idx, ok = select_knn(win, self.k)  # [B, K, L]
+        ok = ok & v1[:, None]
+        src2 = torch.cat((f2.xyz.reshape(B, 3, L), f2.feat.reshape(B, -1, L)), 1)  # [B, 3+C2, L]
+        nbr = gather_points(src2, idx)  # [B, 3+C2, K, L]
+        geo = geometry(p1, nbr[:, :3])  # [B, 10, K, L]
+        K = idx.shape[1]
+        h = self.h_mlp(torch.cat((geo, feat1[:, :, None].expand(B, C1, K, L), nbr[:, 3:]), 1))  # [B, 64, K, L]
+        w = masked_softmax(self.attn1(torch.cat((self.geo1(geo), h), 1)), ok)  # [B, 64, K, L]
+        e = (w * h).sum(2)  # [B, 64, L]
+
+        # Stage 2: smooth e over K random f1 neighbours within the radius.
+        table2 = window_table((H, W), (H, W), self.stage2_window, device=p1.device)
+        win2 = window_candidates(p1, v1, p1, table2, self.stage2_radius)
+        idx2, ok2 = select_random_k(win2, self.stage2_k, self.training, self.seed)  # [B, K2, L]
+        ok2 = ok2 & v1[:, None]
+        nbr2 = gather_points(torch.cat((p1, e), 1), idx2)  # [B, 3+64, K2, L]
+        geo2 = geometry(p1, nbr2[:, :3])
+        K2 = idx2.shape[1]
+        e_nbr = nbr2[:, 3:]  # [B, 64, K2, L]
+        logits = self.attn2(torch.cat((self.geo2(geo2), feat1[:, :, None].expand(B, C1, K2, L), e_nbr), 1))
+        out = (masked_softmax(logits, ok2) * e_nbr).sum(2)  # [B, 64, L]
+        return out.view(B, self.out_ch, H, W)
+
+
+__all__ = ["AttentiveCostVolume", "geometry", "masked_softmax"]

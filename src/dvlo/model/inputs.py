@@ -1,0 +1,119 @@
+"""Network inputs: batching raw frames, and the per-pixel LiDAR/camera geometry of spec architecture.md §1.
+
+`batch_frames` turns a list of scans (any N each), images (any size) and calibrations into one `FrameBatch`:
+- scans are zero-padded to the largest N with a valid mask (padding is only a batching device: no cap on N);
+- images are ImageNet-normalised and zero-padded bottom/right to `config.image_hw` (an image larger than that is
+  cropped bottom/right: the top-left origin, and so the calibration, is unchanged; points beyond the crop are not
+  fusable);
+- each sample keeps its own P2 and Tr.
+Building the batch loops over samples once (collation); everything after it is batched tensor code.
+
+`range_image_inputs` is the "range image" stage of the forward pass: radius filter, cylindrical projection, and for
+every grid pixel the image coordinates (u', v') = project(P2 · Tr · X) of its point and the fusion mask.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from dvlo.data.calib import Calib
+from dvlo.geometry import fusion_mask, project_to_image, range_image
+from dvlo.geometry.se3 import se3_inverse, transform_points
+from dvlo.model.config import DVLOConfig
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass
+class FrameBatch:
+    """B frames ready for `DVLO.encode`."""
+
+    points: Tensor  # [B, N, 3] float32 velodyne xyz, zero-padded
+    valid: Tensor  # [B, N] bool, False on padding
+    image: Tensor | None  # [B, 3, Hp, Wp] ImageNet-normalised, zero-padded; None for lidar-only
+    image_hw: Tensor  # [B, 2] unpadded (visible) image size, for the fusion mask
+    P2: Tensor  # [B, 3, 4] left colour camera projection
+    Tr: Tensor  # [B, 4, 4] velodyne -> cam0
+    aug: Tensor | None = None  # [B, 4, 4] augmentation already applied to `points` (training); pixel coordinates
+    # and the radius filter use the unaugmented points T_aug⁻¹ · p (spec §7)
+
+    def to(self, device: torch.device | str) -> "FrameBatch":
+        return replace(
+            self, **{f.name: None if getattr(self, f.name) is None else getattr(self, f.name).to(device)
+                     for f in fields(self)}
+        )
+
+
+@dataclass
+class GridInputs:
+    """The range image of a batch, with its camera geometry per pixel."""
+
+    xyz: Tensor  # [B, 3, H, W]
+    valid: Tensor  # [B, H, W]
+    uv: Tensor  # [B, H, W, 2] pixel coordinates (u', v') in the (padded) input image, 0 where not fusable
+    fusable: Tensor  # [B, H, W] bool: valid and passes the fusion mask of §1
+
+
+def normalise_image(image: np.ndarray | Tensor) -> Tensor:
+    """HxWx3 uint8 -> [3, H, W] float32 ImageNet-normalised."""
+    x = torch.as_tensor(np.asarray(image)).permute(2, 0, 1).float().div_(255.0)  # [3, H, W]
+    mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
+    std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
+    return (x - mean) / std
+
+
+def batch_frames(
+    scans: Sequence[np.ndarray | Tensor],
+    images: Sequence[np.ndarray | Tensor] | None,
+    calibs: Sequence[Calib] | Calib,
+    config: DVLOConfig,
+    aug: Tensor | np.ndarray | None = None,
+    device: torch.device | str = "cpu",
+) -> FrameBatch:
+    """Collate frames: scans `[N_b, 3|4]` (reflectance dropped), images `[H_b, W_b, 3]` uint8, one Calib each."""
+    B = len(scans)
+    pts = [torch.as_tensor(np.asarray(s, dtype=np.float32)[:, :3]) for s in scans]
+    lengths = torch.tensor([p.shape[0] for p in pts])
+    points = torch.nn.utils.rnn.pad_sequence(pts, batch_first=True)  # [B, N, 3]
+    valid = torch.arange(points.shape[1])[None] < lengths[:, None]  # [B, N]
+    calibs = [calibs] * B if isinstance(calibs, Calib) else list(calibs)
+    P2 = torch.as_tensor(np.stack([c.P2 for c in calibs]), dtype=torch.float32)  # [B, 3, 4]
+    Tr = torch.as_tensor(np.stack([c.Tr for c in calibs]), dtype=torch.float32)  # [B, 4, 4]
+    Hp, Wp = config.image_hw
+    image = None
+    hw = torch.tensor([[Hp, Wp]] * B, dtype=torch.float32)
+    if images is not None and config.modality == "fused":
+        image = torch.zeros(B, 3, Hp, Wp)  # zero after normalisation = the mean colour, in the padding
+        for b, im in enumerate(images):
+            x = normalise_image(im)[:, :Hp, :Wp]  # [3, h, w], cropped if larger than the padded size
+            image[b, :, : x.shape[1], : x.shape[2]] = x
+            hw[b, 0], hw[b, 1] = x.shape[1], x.shape[2]
+    aug_t = None if aug is None else torch.as_tensor(np.asarray(aug), dtype=torch.float32)
+    return FrameBatch(points, valid, image, hw, P2, Tr, aug_t).to(device)
+
+
+def range_image_inputs(frame: FrameBatch, config: DVLOConfig) -> GridInputs:
+    """Radius filter, cylindrical projection, per-pixel (u', v') and fusion mask (spec §1)."""
+    raw = frame.points if frame.aug is None else transform_points(se3_inverse(frame.aug), frame.points)
+    valid = frame.valid
+    if config.max_radius_xy is not None:  # §1: applied in every forward pass, evaluation included
+        valid = valid & (raw[..., :2].norm(dim=-1) <= config.max_radius_xy)
+    valid = valid & (frame.points.abs().sum(-1) > 0)  # an all-zero point means "empty" on the grid (§1)
+    xyz, index = range_image(frame.points, valid, config.grid)  # [B, 3, H, W], [B, H, W]
+    grid_valid = index >= 0
+    B, _, H, W = xyz.shape
+    # Pixel coordinates come from the unaugmented points (§7), so project the pixel's raw point.
+    raw_grid = raw.gather(1, index.clamp_min(0).view(B, H * W, 1).expand(B, H * W, 3))  # [B, HW, 3]
+    uv, depth, cam = project_to_image(raw_grid, frame.P2, frame.Tr)  # [B, HW, 2], [B, HW], [B, HW, 3]
+    fusable = fusion_mask(uv, depth, cam, frame.image_hw, config.box) & grid_valid.view(B, H * W)
+    uv = uv * fusable[..., None].to(uv.dtype)
+    return GridInputs(xyz, grid_valid, uv.view(B, H, W, 2), fusable.view(B, H, W))
+
+
+__all__ = ["FrameBatch", "GridInputs", "batch_frames", "normalise_image", "range_image_inputs"]

@@ -1,0 +1,336 @@
+"""Local Fuser (paper §3.2, eq. 3-4; spec §4) and the alternatives of the paper's ablation (tables 5 and 6).
+
+All four variants share one interface:
+
+    forward(img_feat [B, C, H_I, W_I], uv [B, H_l, W_l, 2], fusable [B, H_l, W_l] bool, input_hw (Hp, Wp))
+        -> F_L [B, C, H_l, W_l], zeros where not fusable (spec §4 step 6, default placement)
+
+`uv` holds the (u', v') pixel coordinates of each LiDAR-grid pixel's point in the padded input image at full
+resolution; only fusable pixels are read (others may hold anything, NaN included).
+
+Coordinate convention (spec §4 step 2). The projection P2·Tr·X puts the centre of image pixel k at coordinate k
+(KITTI / OpenCV), so the padded image spans [-0.5, Wp - 0.5]. Every feature map covers that same extent, so with
+`grid_sample(align_corners=False)` (whose -1..1 spans the outer edges of the corner pixels) one normalisation
+serves every level: x_norm = (2u' + 1) / Wp - 1, which on a map of W_I columns (level scale s = W_I / Wp) is the
+feature-pixel coordinate x_f = (u' + 0.5)·s - 0.5. `padding_mode="border"` keeps points within half a pixel of the
+image edge from blending in zeros.
+
+Variants (`build_local_fuser(kind, ...)`):
+- "cluster"   the paper's clustering fuser, exactly spec §4 steps 1-5;
+- "attention" Swin-like windowed cross-attention: centres query the pseudo points of their region (table 6);
+- "conv"      EPNet-like LI-Fusion: conv on F_I, sample at the point, learned gate, 1×1 conv (table 6);
+- "none"      no Local Fuser ("w/o LoF", table 5): F_L = 1×1 projection of F_I sampled at the point.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+LocalFuserKind = Literal["cluster", "attention", "conv", "none"]
+
+
+# --------------------------------------------------------------------------------------------------- coordinates
+def pixel_to_grid(uv: Tensor, input_hw: tuple[int, int]) -> Tensor:
+    """(u', v') in padded-image pixels -> grid_sample coordinates in [-1, 1] (align_corners=False, see top)."""
+    h, w = input_hw
+    gx = (2.0 * uv[..., 0] + 1.0) / w - 1.0
+    gy = (2.0 * uv[..., 1] + 1.0) / h - 1.0
+    return torch.stack((gx, gy), dim=-1)  # [..., 2]
+
+
+def feature_coords(uv: Tensor, input_hw: tuple[int, int], feat_hw: tuple[int, int]) -> Tensor:
+    """(u', v') in padded-image pixels -> continuous (x, y) on a feature map, pixel centres at integers."""
+    scale = uv.new_tensor([feat_hw[1] / input_hw[1], feat_hw[0] / input_hw[0]])  # level scale (W_I/Wp, H_I/Hp)
+    return (uv + 0.5) * scale - 0.5  # [..., 2]
+
+
+def sample_at_grid(img_feat: Tensor, uv: Tensor, input_hw: tuple[int, int]) -> Tensor:
+    """Bilinear F_I at every LiDAR-grid pixel's (u', v'): [B, C, H_I, W_I], [B, H_l, W_l, 2] -> [B, C, H_l, W_l]."""
+    # Normalise in at least float32 (a half-precision u' near 1296 would be off by up to a pixel), then match F_I.
+    uv = uv.to(torch.promote_types(uv.dtype, torch.float32))
+    grid = pixel_to_grid(uv, input_hw).to(img_feat.dtype)  # [B, H_l, W_l, 2]
+    return F.grid_sample(img_feat, grid, mode="bilinear", padding_mode="border", align_corners=False)
+
+
+def _safe_uv(uv: Tensor, fusable: Tensor) -> Tensor:
+    # Non-fusable pixels (behind the camera, empty) may carry inf/NaN; grid_sample's backward would spread them into
+    # the image gradient even where the output is masked, so they are replaced before any sampling.
+    return torch.where(fusable[..., None], torch.nan_to_num(uv, nan=0.0, posinf=0.0, neginf=0.0), 0.0)
+
+
+# ------------------------------------------------------------------------------------------------------ regions
+class RegionPartition:
+    """Swin-style fold of an H×W map into fold_h×fold_w regions (spec §4 step 3), padding H, W up to the fold."""
+
+    def __init__(self, height: int, width: int, fold: tuple[int, int]) -> None:
+        self.h, self.w = height, width
+        self.fh, self.fw = fold
+        self.rh, self.rw = -(-height // self.fh), -(-width // self.fw)  # region size, ceil division
+        self.hp, self.wp = self.rh * self.fh, self.rw * self.fw  # padded map size
+
+    @property
+    def num_regions(self) -> int:
+        return self.fh * self.fw
+
+    def split(self, x: Tensor) -> Tensor:
+        """[B, C, H, W] -> [B·R, P, C] with P = rh·rw pseudo points per region (padding pixels are zeros)."""
+        b, c = x.shape[:2]
+        x = F.pad(x, (0, self.wp - self.w, 0, self.hp - self.h))  # [B, C, hp, wp]
+        x = x.view(b, c, self.fh, self.rh, self.fw, self.rw)
+        return x.permute(0, 2, 4, 3, 5, 1).reshape(b * self.num_regions, self.rh * self.rw, c)
+
+    def merge(self, y: Tensor, batch: int) -> Tensor:
+        """[B·R, P] -> [B, H, W] (the inverse of split for per-pseudo-point values, padding cropped)."""
+        y = y.view(batch, self.fh, self.fw, self.rh, self.rw).permute(0, 1, 3, 2, 4)
+        return y.reshape(batch, self.hp, self.wp)[:, : self.h, : self.w]
+
+    def real(self, batch: int, device: torch.device) -> Tensor:
+        """[B·R, P] bool: True for pseudo points that are real pixels, False for the fold padding."""
+        ones = torch.ones(1, 1, self.h, self.w, device=device)
+        return self.split(ones)[..., 0].bool().repeat(batch, 1)
+
+    def region_of(self, xy: Tensor) -> Tensor:
+        """Region index of continuous feature coordinates [N, 2]: the region of the nearest feature pixel."""
+        ix = torch.floor(xy[:, 0] + 0.5).long().clamp(0, self.w - 1)
+        iy = torch.floor(xy[:, 1] + 0.5).long().clamp(0, self.h - 1)
+        return (iy // self.rh) * self.fw + ix // self.rw  # [N]
+
+
+class CentreGroups(NamedTuple):
+    """Centres sorted into (batch, region) groups and padded to the largest group of this batch (no fixed caps)."""
+
+    table: Tensor  # [G, K] long: index of the centre in each slot (into the N fusable points), N for a dummy slot
+    valid: Tensor  # [G, K] bool: slot holds a real centre
+    group: Tensor  # [N] long: group (b·R + r) of each centre
+    slot: Tensor  # [N] long: slot of each centre inside its group
+
+
+def group_centres(group: Tensor, num_groups: int) -> CentreGroups:
+    """Sort N centres by group id and lay them out as a padded [G, K] table, K = the largest count (dynamic)."""
+    n = group.numel()
+    counts = torch.bincount(group, minlength=num_groups)  # [G]
+    k = max(int(counts.max()) if n > 0 else 0, 1)  # one host sync; K >= 1 keeps empty batches well-shaped
+    order = torch.argsort(group, stable=True)  # [N]
+    starts = torch.cumsum(counts, 0) - counts  # [G] first sorted position of each group
+    slot = torch.empty_like(group)
+    slot[order] = torch.arange(n, device=group.device) - starts[group[order]]
+    table = torch.full((num_groups, k), n, dtype=torch.long, device=group.device)
+    table[group, slot] = torch.arange(n, device=group.device)
+    return CentreGroups(table, table < n, group, slot)
+
+
+class _Centres(NamedTuple):
+    b: Tensor  # [N] batch index of each fusable LiDAR-grid pixel (row-major order of the mask)
+    h: Tensor  # [N] its row on the LiDAR grid
+    w: Tensor  # [N] its column
+    groups: CentreGroups
+    part: RegionPartition
+
+
+def _locate_centres(
+    img_feat: Tensor, uv: Tensor, fusable: Tensor, input_hw: tuple[int, int], fold: tuple[int, int]
+) -> _Centres:
+    """Fusable points become cluster centres (spec §4 step 2), grouped by the region their (u', v') falls in."""
+    bsz, _, hi, wi = img_feat.shape
+    part = RegionPartition(hi, wi, fold)
+    b, h, w = fusable.nonzero(as_tuple=True)  # [N] each
+    xy = feature_coords(uv[b, h, w], input_hw, (hi, wi))  # [N, 2]
+    groups = group_centres(b * part.num_regions + part.region_of(xy), bsz * part.num_regions)
+    return _Centres(b, h, w, groups, part)
+
+
+def _place(values: Tensor, centres: _Centres, like: Tensor, grid_hw: tuple[int, int]) -> Tensor:
+    """Per-centre features [N, C] -> LiDAR-grid map [B, C, H_l, W_l], zeros elsewhere (spec §4 step 6)."""
+    out = values.new_zeros(like.shape[0], grid_hw[0], grid_hw[1], values.shape[1])  # [B, H_l, W_l, C]
+    out = out.index_put((centres.b, centres.h, centres.w), values)
+    return out.permute(0, 3, 1, 2).contiguous()  # [B, C, H_l, W_l]
+
+
+# ----------------------------------------------------------------------------------------- cluster (the paper)
+class _Assignment(NamedTuple):
+    centre: Tensor  # [G, P] long: assigned centre (index into the N fusable points), N where none
+    assigned: Tensor  # [G, P] bool: pseudo point is a real pixel and its region has a centre
+    sim: Tensor  # [G, P] cosine similarity to the assigned centre (0 where unassigned), differentiable
+    v_pp: Tensor  # [G, P, C] value projection of the pseudo points
+    v_c: Tensor  # [N, C] value projection of the centres
+    centres: _Centres
+
+
+class ClusterLocalFuser(nn.Module):
+    """Clustering-based Local Fuser (paper §3.2, eq. 3-4; spec §4 steps 1-5)."""
+
+    def __init__(self, channels: int, regions: tuple[int, int]) -> None:
+        super().__init__()
+        self.channels = channels
+        self.regions = tuple(regions)  # region fold (fold_h, fold_w) of the feature map
+        # f (similarity) and v (value) as one 1×1 conv with 2C outputs. Both are linear, so applying them to the map
+        # and then sampling bilinearly equals applying them to the bilinearly sampled centre feature F_c.
+        self.fv = nn.Conv2d(channels, 2 * channels, kernel_size=1)
+        self.alpha = nn.Parameter(torch.tensor(1.0))  # similarity scale, eq. 3 (init 1, spec §4 step 5)
+        self.beta = nn.Parameter(torch.tensor(0.0))  # similarity shift, eq. 3 (init 0)
+        self.proj = nn.Linear(channels, channels)  # final 1×1 projection (spec §4 step 5)
+
+    def _assign(self, img_feat: Tensor, uv: Tensor, fusable: Tensor, input_hw: tuple[int, int]) -> _Assignment:
+        c = self.channels
+        uv = _safe_uv(uv, fusable)
+        fv = self.fv(img_feat)  # [B, 2C, H_I, W_I]
+        centres = _locate_centres(img_feat, uv, fusable, input_hw, self.regions)
+        fv_c = sample_at_grid(fv, uv, input_hw).permute(0, 2, 3, 1)[centres.b, centres.h, centres.w]  # [N, 2C]
+        f_c, v_c = fv_c.split(c, dim=1)  # [N, C] each
+        f_pp, v_pp = centres.part.split(fv).split(c, dim=2)  # [G, P, C] each: step 1, pseudo points per region
+        groups = centres.groups
+        f_c = torch.cat((F.normalize(f_c, dim=1), f_c.new_zeros(1, c)))[groups.table]  # [G, K, C], dummies zero
+        sim = torch.einsum("gpc,gkc->gpk", F.normalize(f_pp, dim=2), f_c)  # [G, P, K] cosine s_ij, step 4
+        # Dummy slots get -inf so they never win; the argmax is over s (spec: the public code's argmax over
+        # σ(αs+β) differs only when α < 0).
+        sim = sim.masked_fill_(~groups.valid[:, None, :], float("-inf"))
+        s_best, k_best = sim.max(dim=2)  # [G, P]
+        assigned = centres.part.real(img_feat.shape[0], img_feat.device) & groups.valid.any(dim=1, keepdim=True)
+        centre = groups.table.gather(1, k_best)  # [G, P]
+        s_best = torch.where(assigned, s_best, 0.0)  # drop the -inf of centre-less regions (no NaN in backward)
+        return _Assignment(centre, assigned, s_best, v_pp, v_c, centres)
+
+    def forward(self, img_feat: Tensor, uv: Tensor, fusable: Tensor, input_hw: tuple[int, int]) -> Tensor:
+        a = self._assign(img_feat, uv, fusable, input_hw)
+        n = a.v_c.shape[0]
+        weight = torch.sigmoid(self.alpha * a.sim + self.beta)  # [G, P] σ(α s_ij + β), eq. 3
+        idx = a.centre[a.assigned]  # [A] centre of each assigned pseudo point
+        w_a = weight[a.assigned]  # [A]
+        contrib = (w_a[:, None] * a.v_pp[a.assigned]).to(a.v_c.dtype)  # [A, C] (cast: autocast mixes dtypes)
+        num = a.v_c.index_add(0, idx, contrib)  # [N, C] v(F_c) + Σ_j σ(.) v(F_pp^j)
+        den = torch.ones(n, dtype=w_a.dtype, device=w_a.device).index_add(0, idx, w_a)  # [N] X = 1 + Σ_j σ(.)
+        f_l = self.proj(num / den[:, None])  # [N, C], eq. 3-4 then the final projection
+        return _place(f_l, a.centres, img_feat, fusable.shape[1:])
+
+    @torch.no_grad()
+    def assign(self, img_feat: Tensor, uv: Tensor, fusable: Tensor, input_hw: tuple[int, int]) -> Tensor:
+        """Cluster of every pseudo point (paper fig. 7): [B, H_I, W_I] long, the flat LiDAR-grid index h·W_l + w of
+        its assigned centre, -1 where its region has no centre."""
+        a = self._assign(img_feat, uv, fusable, input_hw)
+        ce = a.centres
+        flat = ce.h * fusable.shape[2] + ce.w  # [N]
+        lut = torch.cat((flat, flat.new_full((1,), -1)))  # [N + 1]: dummy index N -> -1
+        per_pp = torch.where(a.assigned, lut[a.centre], -1)  # [G, P]
+        return ce.part.merge(per_pp, img_feat.shape[0])  # [B, H_I, W_I]
+
+
+# ---------------------------------------------------------------------------------- attention (table 6 ablation)
+class AttentionLocalFuser(nn.Module):
+    """Swin-like windowed cross-attention: each centre (query) attends to the pseudo points of its region.
+
+    q from the bilinearly sampled F_c, k and v from the pseudo points, softmax over the region's real pixels,
+    multi-head with head width 16 (1/2/4/8 heads at 16/32/64/128 channels), then F_c + out-projection (residual)
+    and the final 1×1 projection.
+    """
+
+    def __init__(self, channels: int, regions: tuple[int, int], head_dim: int = 16) -> None:
+        super().__init__()
+        self.channels = channels
+        self.regions = tuple(regions)
+        self.heads = max(1, channels // head_dim)
+        if channels % self.heads:
+            raise ValueError(f"channels {channels} not divisible into {self.heads} heads")
+        self.q = nn.Linear(channels, channels)
+        # No key bias: q·b_k is the same for every key of a query, so softmax cancels it (it would get no gradient).
+        self.k = nn.Conv2d(channels, channels, kernel_size=1, bias=False)
+        self.v = nn.Conv2d(channels, channels, kernel_size=1)
+        self.out = nn.Linear(channels, channels)
+        self.proj = nn.Linear(channels, channels)
+
+    def forward(self, img_feat: Tensor, uv: Tensor, fusable: Tensor, input_hw: tuple[int, int]) -> Tensor:
+        c, nh = self.channels, self.heads
+        uv = _safe_uv(uv, fusable)
+        centres = _locate_centres(img_feat, uv, fusable, input_hw, self.regions)
+        groups = centres.groups
+        f_c = sample_at_grid(img_feat, uv, input_hw).permute(0, 2, 3, 1)[centres.b, centres.h, centres.w]  # [N, C]
+        q = torch.cat((self.q(f_c), f_c.new_zeros(1, c)))[groups.table]  # [G, K, C] (dummy queries are zeros)
+        k = centres.part.split(self.k(img_feat))  # [G, P, C]
+        v = centres.part.split(self.v(img_feat))  # [G, P, C]
+        g, kk, p = q.shape[0], q.shape[1], k.shape[1]
+        q = q.view(g, kk, nh, c // nh).transpose(1, 2)  # [G, nh, K, hd]
+        k = k.reshape(g, p, nh, c // nh).transpose(1, 2)  # [G, nh, P, hd]
+        v = v.reshape(g, p, nh, c // nh).transpose(1, 2)  # [G, nh, P, hd]
+        real = centres.part.real(img_feat.shape[0], img_feat.device)  # [G, P]
+        # Regions made only of fold padding hold no centre; letting them attend to their padding keeps softmax finite.
+        keys = real | ~real.any(dim=1, keepdim=True)  # [G, P]
+        o = F.scaled_dot_product_attention(q, k, v, attn_mask=keys[:, None, None, :])  # [G, nh, K, hd]
+        o = o.transpose(1, 2).reshape(g, kk, c)[groups.group, groups.slot]  # [N, C] back to the centres
+        return _place(self.proj(f_c + self.out(o)), centres, img_feat, fusable.shape[1:])
+
+
+# ---------------------------------------------------------------------------------------- conv (table 6 ablation)
+class ConvLocalFuser(nn.Module):
+    """EPNet-like LI-Fusion (convolution-based local fusion).
+
+    EPNet predicts a per-point weight from point and image features, sigmoid(fc(tanh(fc(F_I) + fc(F_P)))). Here the
+    fuser sees only the image side, so: a 3×3 conv + BN + ReLU gives each image pixel its local neighbourhood (the
+    convolutional counterpart of a cluster), F_I is sampled bilinearly at (u', v'), the gate is
+    sigmoid(fc2(tanh(fc1(F_s)))) with fc1: C -> C/4 (EPNet's reduction), and a 1×1 projection follows.
+    """
+
+    def __init__(self, channels: int, regions: tuple[int, int]) -> None:
+        super().__init__()
+        self.regions = tuple(regions)  # unused: convolution has no regions; kept for the shared interface
+        self.conv = nn.Sequential(
+            nn.Conv2d(channels, channels, kernel_size=3, padding=1, bias=False),
+            nn.BatchNorm2d(channels),
+            nn.ReLU(inplace=True),
+        )
+        hidden = max(1, channels // 4)
+        self.gate = nn.Sequential(
+            nn.Conv2d(channels, hidden, kernel_size=1), nn.Tanh(), nn.Conv2d(hidden, 1, kernel_size=1), nn.Sigmoid()
+        )
+        self.proj = nn.Conv2d(channels, channels, kernel_size=1)
+
+    def forward(self, img_feat: Tensor, uv: Tensor, fusable: Tensor, input_hw: tuple[int, int]) -> Tensor:
+        f_s = sample_at_grid(self.conv(img_feat), _safe_uv(uv, fusable), input_hw)  # [B, C, H_l, W_l]
+        f_l = self.proj(f_s * self.gate(f_s))  # [B, C, H_l, W_l]
+        return torch.where(fusable[:, None], f_l, 0.0)
+
+
+# ------------------------------------------------------------------------------------- none ("w/o LoF", table 5)
+class NoLocalFuser(nn.Module):
+    """Without Local Fuser: F_L = 1×1 projection of F_c (F_I sampled at (u', v')), fused by the Global Fuser."""
+
+    def __init__(self, channels: int, regions: tuple[int, int]) -> None:
+        super().__init__()
+        self.regions = tuple(regions)  # unused, shared interface
+        self.proj = nn.Conv2d(channels, channels, kernel_size=1)
+
+    def forward(self, img_feat: Tensor, uv: Tensor, fusable: Tensor, input_hw: tuple[int, int]) -> Tensor:
+        f_c = sample_at_grid(img_feat, _safe_uv(uv, fusable), input_hw)  # [B, C, H_l, W_l]
+        return torch.where(fusable[:, None], self.proj(f_c), 0.0)
+
+
+_LOCAL_FUSERS: dict[str, type[nn.Module]] = {
+    "cluster": ClusterLocalFuser,
+    "attention": AttentionLocalFuser,
+    "conv": ConvLocalFuser,
+    "none": NoLocalFuser,
+}
+
+
+def build_local_fuser(kind: LocalFuserKind, channels: int, regions: tuple[int, int]) -> nn.Module:
+    """The Local Fuser of one level: `channels` image channels in and out, `regions` the (fold_h, fold_w) fold."""
+    if kind not in _LOCAL_FUSERS:
+        raise ValueError(f"unknown local fuser {kind!r}; expected one of {sorted(_LOCAL_FUSERS)}")
+    return _LOCAL_FUSERS[kind](channels, tuple(regions))
+
+
+__all__ = [
+    "LocalFuserKind",
+    "build_local_fuser",
+    "ClusterLocalFuser",
+    "AttentionLocalFuser",
+    "ConvLocalFuser",
+    "NoLocalFuser",
+    "RegionPartition",
+    "group_centres",
+    "pixel_to_grid",
+    "feature_coords",
+    "sample_at_grid",
+]

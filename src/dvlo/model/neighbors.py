@@ -1,0 +1,182 @@
+"""Projection-aware neighbour search on cylindrical grids (spec architecture.md §2, §6).
+
+Every neighbourhood in DVLO is a kh×kw window of a range-image grid, never a global kNN:
+- columns wrap around (the grid is a 360° cylinder), rows do not (zero padding: slots above/below are empty);
+- a slot counts only if its source pixel is valid (and, for set convs, within the radius of the centre).
+
+The spec's pure-PyTorch route pads W circularly, H with zeros and calls `F.unfold`. We build the same window as a
+static index table instead: `table[s, l]` is the flat source pixel of window slot s of output pixel l (−1 for a
+padded row). The slot order is unfold's (row-major over the kh×kw window), and the centre of output pixel (h, w) is
+source pixel (h·s_h, w·s_w), exactly unfold's centring. The table form has two advantages: one table serves both
+downsampling (set conv) and upsampling (set upconv, centre (h // s_h, w // s_w)), and after selecting K slots we
+gather only the K chosen features instead of unfolding all kh·kw of them (the l0 refinement window has 451 slots).
+
+A window wider than the grid would list a column twice; the effective width is clamped to the largest odd number
+≤ W so that every slot is a distinct pixel (this only happens on tiny test grids).
+
+Selection:
+- random-K: rank the eligible slots by a random key and `topk` (spec §2). In training the keys are fresh each call;
+  in eval they are a fixed random order of window slots (seeded), i.e. "the first K valid ones in a random order of
+  window slots", so inference is deterministic and reproducible from a checkpoint.
+- exact kNN (cost volume): `topk` of the smallest `where(valid, d², inf)`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import torch
+from torch import Tensor
+
+
+def effective_window(window: tuple[int, int], src_w: int) -> tuple[int, int]:
+    """Clamp the window width so wrapped columns never repeat a pixel (largest odd width ≤ src_w)."""
+    kh, kw = window
+    max_w = src_w if src_w % 2 == 1 else src_w - 1
+    return kh, max(1, min(kw, max_w))
+
+
+@lru_cache(maxsize=256)
+def _window_table_cached(
+    src_hw: tuple[int, int],
+    out_hw: tuple[int, int],
+    window: tuple[int, int],
+    stride: tuple[int, int],
+    upsample: bool,
+    device: str,
+) -> Tensor:
+    hs, ws = src_hw
+    ho, wo = out_hw
+    kh, kw = effective_window(window, ws)
+    sh, sw = stride
+    rows_o = torch.arange(ho, device=device)
+    cols_o = torch.arange(wo, device=device)
+    # Centre pixel in the source grid: strided indexing for a set conv, integer division for an upconv (§6.4).
+    ch = rows_o // sh if upsample else rows_o * sh  # [Ho]
+    cw = cols_o // sw if upsample else cols_o * sw  # [Wo]
+    dh = torch.arange(kh, device=device) - kh // 2  # [kh]
+    dw = torch.arange(kw, device=device) - kw // 2  # [kw]
+    rows = ch[None, None, :, None] + dh[:, None, None, None]  # [kh, 1, Ho, 1]
+    cols = (cw[None, None, None, :] + dw[None, :, None, None]) % ws  # [1, kw, 1, Wo]: columns wrap
+    flat = rows * ws + cols  # [kh, kw, Ho, Wo]
+    inside = (rows >= 0) & (rows < hs)  # rows are zero-padded, never wrapped
+    flat = torch.where(inside, flat, torch.full_like(flat, -1))
+    return flat.reshape(kh * kw, ho * wo).contiguous()  # [S, L]
+
+
+def window_table(
+    src_hw: tuple[int, int],
+    out_hw: tuple[int, int],
+    window: tuple[int, int],
+    stride: tuple[int, int] = (1, 1),
+    upsample: bool = False,
+    device: torch.device | str = "cpu",
+) -> Tensor:
+    """Flat source-pixel index of every window slot of every output pixel: `[S, L]` long, −1 for padded rows.
+
+    S = kh·kw (width clamped, see `effective_window`), L = H_out·W_out. Cached per shape and device: the table is
+    a constant of the architecture, so the streaming path never rebuilds it.
+    """
+    return _window_table_cached(
+        tuple(src_hw), tuple(out_hw), tuple(window), tuple(stride), bool(upsample), str(torch.device(device))
+    )
+
+
+@lru_cache(maxsize=256)
+def _slot_keys_cached(slots: int, seed: int, device: str) -> Tensor:
+    g = torch.Generator().manual_seed(seed * 1_000_003 + slots)
+    return torch.rand(slots, 1, generator=g).to(device)  # [S, 1], broadcast over output pixels
+
+
+@dataclass
+class Window:
+    """The candidate neighbours of L centres: source index `[B, S, L]` and eligibility `[B, S, L]`."""
+
+    index: Tensor  # [1 or B, S, L] long flat source pixel (−1 on padded rows)
+    ok: Tensor  # [B, S, L] bool: slot inside the grid, source valid (and within the radius, when one is given)
+    d2: Tensor  # [B, S, L] squared distance to the centre
+
+
+def gather_points(x: Tensor, index: Tensor) -> Tensor:
+    """Gather grid values at flat pixel indices: `[B, C, HW]` with `[B, S, L]` -> `[B, C, S, L]` (−1 reads pixel 0)."""
+    B, C, _ = x.shape
+    S, L = index.shape[-2:]
+    flat = index.clamp_min(0).reshape(index.shape[0], 1, S * L).expand(B, C, S * L)  # [B, C, S·L]
+    return x.gather(2, flat).view(B, C, S, L)
+
+
+def window_candidates(
+    src_xyz: Tensor,
+    src_valid: Tensor,
+    ctr_xyz: Tensor,
+    table: Tensor,
+    radius: float | None = None,
+) -> Window:
+    """Eligible window slots for each centre.
+
+    `src_xyz` `[B, 3, HW_src]`, `src_valid` `[B, HW_src]`, `ctr_xyz` `[B, 3, L]`, `table` `[S, L]` from
+    `window_table`. A slot is eligible when it is inside the grid, its source pixel is valid and (if `radius` is
+    given) it lies within `radius` of the centre.
+    """
+    B = src_xyz.shape[0]
+    S, L = table.shape
+    flat = table.clamp_min(0).reshape(-1)  # [S·L]
+    nbr = src_xyz.index_select(2, flat).view(B, 3, S, L)  # [B, 3, S, L]: the table is shared by the batch
+    d2 = (nbr - ctr_xyz[:, :, None, :]).square().sum(1)  # [B, S, L]
+    ok = src_valid.index_select(1, flat).view(B, S, L) & (table >= 0)  # [B, S, L]
+    if radius is not None:
+        ok = ok & (d2 <= radius * radius)
+    return Window(table[None], ok, d2)
+
+
+def select_random_k(win: Window, k: int, training: bool, seed: int = 0) -> tuple[Tensor, Tensor]:
+    """K random eligible slots per centre (spec §2): (source index `[B, K, L]`, selected-and-eligible `[B, K, L]`).
+
+    Eligible slots are ranked by a random key (fresh in training, a fixed seeded order of window slots in eval);
+    ineligible slots get key −1, so they are picked only when fewer than K slots are eligible, and then come back
+    with `ok = False` so the caller masks them out of the max-pool / softmax.
+    """
+    B, S, L = win.ok.shape
+    k = min(k, S)
+    if training:
+        key = torch.rand(B, S, L, device=win.ok.device)  # [B, S, L]
+    else:
+        key = _slot_keys_cached(S, seed, str(win.ok.device)).expand(S, L)  # [S, L]
+    score = torch.where(win.ok, key, torch.full_like(key, -1.0))  # [B, S, L]
+    slot = score.topk(k, dim=1).indices  # [B, K, L]
+    return _take(win, slot)
+
+
+def select_knn(win: Window, k: int) -> tuple[Tensor, Tensor]:
+    """The K nearest eligible slots per centre (exact within the window, spec §6): same outputs as `select_random_k`."""
+    S = win.ok.shape[1]
+    k = min(k, S)
+    d2 = torch.where(win.ok, win.d2, torch.full_like(win.d2, torch.inf))  # [B, S, L]
+    slot = d2.topk(k, dim=1, largest=False).indices  # [B, K, L]
+    return _take(win, slot)
+
+
+def _take(win: Window, slot: Tensor) -> tuple[Tensor, Tensor]:
+    B = slot.shape[0]
+    index = win.index.expand(B, -1, -1).gather(1, slot)  # [B, K, L] flat source pixel
+    ok = win.ok.gather(1, slot)  # [B, K, L]
+    return index, ok
+
+
+def strided_centres(xyz: Tensor, valid: Tensor, stride: tuple[int, int]) -> tuple[Tensor, Tensor]:
+    """Output grid of a strided set conv: pixel (h, w) is input pixel (h·s_h, w·s_w) (spec §2)."""
+    sh, sw = stride
+    return xyz[:, :, ::sh, ::sw], valid[:, ::sh, ::sw]  # [B, 3, Ho, Wo], [B, Ho, Wo]
+
+
+__all__ = [
+    "Window",
+    "effective_window",
+    "gather_points",
+    "select_knn",
+    "select_random_k",
+    "strided_centres",
+    "window_candidates",
+    "window_table",
+]

@@ -1,0 +1,110 @@
+"""Projection-aware set conv and the four-level point pyramid (spec architecture.md §2).
+
+A set conv at stride (s_h, s_w) keeps input pixel (h·s_h, w·s_w) as centre, takes the valid neighbours within the
+radius from a kh×kw window around it (columns wrap, rows zero-padded), keeps K of them at random, runs
+`[xyz_nbr − xyz_ctr, feat_nbr]` through a shared MLP (1×1 conv + BN + ReLU per layer) and max-pools over K.
+
+Departure from the public code (spec §2): empty slots are excluded from the max by a mask (the public code lets
+them enter as [−p_c, 0]); an invalid centre, or one with no valid neighbour, gives a zero feature.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from dvlo.model.neighbors import gather_points, select_random_k, strided_centres, window_candidates, window_table
+
+
+def shared_mlp(in_ch: int, widths: tuple[int, ...]) -> nn.Sequential:
+    """1×1 conv + BN + ReLU per layer (spec §6.5: every MLP, the last before a softmax included)."""
+    layers: list[nn.Module] = []
+    for w in widths:
+        layers += [nn.Conv2d(in_ch, w, 1, bias=False), nn.BatchNorm2d(w), nn.ReLU(inplace=True)]
+        in_ch = w
+    return nn.Sequential(*layers)
+
+
+def masked_max(x: Tensor, ok: Tensor) -> Tensor:
+    """Max over the K axis of `[B, C, K, L]`, ignoring slots with ok `[B, K, L]` False; 0 where none is ok."""
+    neg = torch.finfo(x.dtype).min
+    out = x.masked_fill(~ok[:, None], neg).amax(2)  # [B, C, L]
+    return out * ok.any(1, keepdim=True).to(x.dtype)  # [B, C, L]: zero feature for an empty neighbourhood
+
+
+@dataclass
+class PointLevel:
+    """One pyramid level of one frame: the grid's points, which pixels hold one, and their features."""
+
+    xyz: Tensor  # [B, 3, H, W] point coordinates (0 where empty)
+    valid: Tensor  # [B, H, W] bool
+    feat: Tensor  # [B, C, H, W] features (F_G after fusion), 0 at invalid pixels
+
+
+class SetConv(nn.Module):
+    """One projection-aware set conv: (xyz, valid, feat) at H×W -> the same at ceil(H/s_h)×ceil(W/s_w)."""
+
+    def __init__(
+        self,
+        in_ch: int,
+        mlp: tuple[int, ...],
+        window: tuple[int, int],
+        stride: tuple[int, int],
+        k: int,
+        radius: float,
+        seed: int = 0,
+    ):
+        super().__init__()
+        self.in_ch, self.window, self.stride, self.k, self.radius, self.seed = in_ch, window, stride, k, radius, seed
+        self.mlp = shared_mlp(3 + in_ch, mlp)
+        self.out_ch = mlp[-1]
+
+    def forward(self, xyz: Tensor, valid: Tensor, feat: Tensor | None) -> PointLevel:
+        B, _, H, W = xyz.shape
+        ctr_xyz, ctr_valid = strided_centres(xyz, valid, self.stride)  # [B, 3, Ho, Wo], [B, Ho, Wo]
+        Ho, Wo = ctr_xyz.shape[-2:]
+        table = window_table((H, W), (Ho, Wo), self.window, self.stride, device=xyz.device)  # [S, L]
+        src_xyz = xyz.reshape(B, 3, H * W)  # [B, 3, HW]
+        ctr = ctr_xyz.reshape(B, 3, Ho * Wo)  # [B, 3, L]
+        win = window_candidates(src_xyz, valid.reshape(B, H * W), ctr, table, self.radius)
+        index, ok = select_random_k(win, self.k, self.training, self.seed)  # [B, K, L] each
+        ok = ok & ctr_valid.reshape(B, 1, Ho * Wo)  # an invalid centre gives a zero feature
+        src = src_xyz if feat is None else torch.cat((src_xyz, feat.reshape(B, -1, H * W)), 1)  # [B, 3+C, HW]
+        nbr = gather_points(src, index)  # [B, 3+C, K, L]
+        rel = nbr[:, :3] - ctr[:, :, None]  # [B, 3, K, L] xyz_nbr − xyz_ctr
+        x = rel if feat is None else torch.cat((rel, nbr[:, 3:]), 1)  # [B, 3+C, K, L]
+        x = x * ok[:, None].to(x.dtype)  # empty slots enter the MLP as zeros (and are masked from the max)
+        out = masked_max(self.mlp(x), ok)  # [B, D, L]
+        return PointLevel(ctr_xyz, ctr_valid, out.view(B, self.out_ch, Ho, Wo))
+
+
+class PointPyramid(nn.Module):
+    """The point branch: four set convs l0..l3 (spec §2 table); weights shared between the two frames.
+
+    The pyramid is exposed level by level (`levels[l]`) because the fusion of level l feeds level l+1.
+    """
+
+    def __init__(
+        self,
+        strides: tuple[tuple[int, int], ...],
+        windows: tuple[tuple[int, int], ...],
+        ks: tuple[int, ...],
+        radii: tuple[float, ...],
+        mlps: tuple[tuple[int, ...], ...],
+        seed: int = 0,
+    ):
+        super().__init__()
+        in_chs = (0, *(m[-1] for m in mlps[:-1]))  # l0 sees only xyz offsets (its input features are zeros)
+        self.levels = nn.ModuleList(
+            SetConv(c, m, win, s, k, r, seed + i)
+            for i, (c, m, win, s, k, r) in enumerate(zip(in_chs, mlps, windows, strides, ks, radii))
+        )
+
+    @property
+    def channels(self) -> tuple[int, ...]:
+        return tuple(level.out_ch for level in self.levels)
+
+
+__all__ = ["PointLevel", "PointPyramid", "SetConv", "masked_max", "shared_mlp"]

@@ -1,0 +1,57 @@
+"""Set upconv: bring a coarse embedding (or mask) up to a finer grid (spec architecture.md §6, refinement step 4).
+
+Each fine pixel (h, w) looks at a 7×15 window of the coarser grid centred at (h // s_h, w // s_w), keeps K = 8 random
+valid coarse points within the radius (9 / 6 / 3 m into l2 / l1 / l0), runs MLP[128, 64] on
+[Δxyz, coarse feature], max-pools over K, concatenates the dense f1 features of the fine pixel and applies MLP[64].
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from dvlo.model.neighbors import gather_points, select_random_k, window_candidates, window_table
+from dvlo.model.set_conv import PointLevel, masked_max, shared_mlp
+
+
+class SetUpConv(nn.Module):
+    """(coarse level, its features `[B, C, Hc, Wc]`, fine level) -> features `[B, D, Hf, Wf]` on the fine grid."""
+
+    def __init__(
+        self,
+        coarse_ch: int,
+        fine_ch: int,
+        stride: tuple[int, int],  # fine -> coarse stride between the two levels
+        window: tuple[int, int] = (7, 15),
+        k: int = 8,
+        radius: float = 9.0,
+        mlp: tuple[int, ...] = (128, 64),
+        mlp2: tuple[int, ...] = (64,),
+        seed: int = 0,
+    ):
+        super().__init__()
+        self.stride, self.window, self.k, self.radius, self.seed = stride, window, k, radius, seed
+        self.mlp = shared_mlp(3 + coarse_ch, mlp)  # on [Δxyz, coarse feature]
+        self.mlp2 = shared_mlp(mlp[-1] + fine_ch, mlp2)  # on [pooled, dense f1 feature]
+        self.out_ch = mlp2[-1]
+
+    def forward(self, coarse: PointLevel, coarse_feat: Tensor, fine: PointLevel) -> Tensor:
+        B, C, Hc, Wc = coarse_feat.shape
+        Hf, Wf = fine.xyz.shape[-2:]
+        L = Hf * Wf
+        ctr = fine.xyz.reshape(B, 3, L)  # [B, 3, L]
+        table = window_table((Hc, Wc), (Hf, Wf), self.window, self.stride, upsample=True, device=ctr.device)
+        src_xyz = coarse.xyz.reshape(B, 3, Hc * Wc)
+        win = window_candidates(src_xyz, coarse.valid.reshape(B, Hc * Wc), ctr, table, self.radius)
+        idx, ok = select_random_k(win, self.k, self.training, self.seed)  # [B, K, L]
+        ok = ok & fine.valid.reshape(B, 1, L)
+        nbr = gather_points(torch.cat((src_xyz, coarse_feat.reshape(B, C, Hc * Wc)), 1), idx)  # [B, 3+C, K, L]
+        x = torch.cat((nbr[:, :3] - ctr[:, :, None], nbr[:, 3:]), 1) * ok[:, None].to(ctr.dtype)
+        pooled = masked_max(self.mlp(x), ok)  # [B, 128→64, L]
+        dense = fine.feat.reshape(B, -1, L)  # [B, Cf, L]
+        out = self.mlp2(torch.cat((pooled, dense), 1)[..., None])[..., 0]  # [B, D, L]
+        out = out * fine.valid.reshape(B, 1, L).to(out.dtype)  # invalid fine pixels carry nothing
+        return out.view(B, self.out_ch, Hf, Wf)
+
+
+__all__ = ["SetUpConv"]

@@ -1,0 +1,95 @@
+"""Odometry over a whole sequence, as named steps: load, run, write poses, evaluate, write results.
+
+Used by `dvlo odometry`, `dvlo demo` and the benchmarks, for DVLO and for KISS-ICP alike.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from dvlo.data.calib import Calib
+from dvlo.data.kitti import KittiOdometrySequence
+from dvlo.errors import FrameError
+from dvlo.fileio import write_text_atomic
+from dvlo.trajectory import write_kitti_poses
+
+
+@dataclass
+class OdometryRun:
+    """What one pass over a sequence produced."""
+
+    sequence: str
+    method: str
+    poses_cam0: np.ndarray  # [n, 4, 4] cam0 poses in cam0 of frame 0 (KITTI poses/XX.txt convention)
+    ms_per_frame: np.ndarray  # [n] wall time of each step
+    device: str
+    threads: int
+
+    def timing(self) -> dict:
+        ms = self.ms_per_frame[1:] if len(self.ms_per_frame) > 1 else self.ms_per_frame  # frame 0 only primes
+        return {
+            "method": self.method,
+            "frames": int(len(self.poses_cam0)),
+            "ms_per_frame_median": float(np.median(ms)),
+            "ms_per_frame_p90": float(np.percentile(ms, 90)),
+            "device": self.device,
+            "threads": self.threads,
+            "machine": f"{platform.machine()} {platform.processor() or platform.platform()}",
+        }
+
+
+def lidar_trajectory_to_cam0(calib: Calib, lidar_poses: np.ndarray) -> np.ndarray:
+    """LiDAR poses in LiDAR frame 0 -> cam0 poses in cam0 frame 0: W_cam = Tr · W_lidar · Tr⁻¹ (evaluation.md)."""
+    return calib.lidar_to_cam(np.asarray(lidar_poses, dtype=np.float64))
+
+
+def make_odometry(method: str, calib: Calib, checkpoint: str | Path | None = None, device: str = "cpu"):
+    """A streaming odometry with `.step(scan, image) -> 4x4 LiDAR pose in frame 0`."""
+    if method == "kiss-icp":
+        from dvlo.baselines.kiss_icp import KissIcpOdometry
+
+        return KissIcpOdometry()
+    if method == "dvlo":
+        from dvlo.odometry import Odometry
+
+        return Odometry.from_checkpoint(checkpoint, calib=calib, device=device)
+    raise ValueError(f"unknown method {method!r}")
+
+
+def run_sequence(seq: KittiOdometrySequence, odometry, method: str, device: str = "cpu",
+                 frames: int | None = None, progress: bool = True) -> OdometryRun:
+    """Stream every frame through `odometry.step`; a bad frame stops the run with its index and file."""
+    import torch
+
+    n = len(seq) if frames is None else min(frames, len(seq))
+    lidar_poses = np.empty((n, 4, 4))
+    ms = np.empty(n)
+    for i in tqdm(range(n), desc=f"{method} {seq.name}", unit="frame", disable=not progress):
+        scan, image = seq.scan(i), seq.image(i)
+        t0 = time.perf_counter()
+        try:
+            pose = odometry.step(scan, image)
+        except FrameError:
+            raise
+        except ValueError as e:  # shape problems inside a step: say which frame
+            raise FrameError(seq.scan_paths[i], i, str(e)) from None
+        ms[i] = 1000.0 * (time.perf_counter() - t0)
+        lidar_poses[i] = pose
+    return OdometryRun(seq.name, method, lidar_trajectory_to_cam0(seq.calib, lidar_poses), ms, device,
+                       torch.get_num_threads())
+
+
+def write_run(run: OdometryRun, out_dir: str | Path) -> Path:
+    """DIR/XX.txt (KITTI format, cam0, frame 0 = I) and DIR/timing.json, each written atomically."""
+    out_dir = Path(out_dir)
+    path = out_dir / f"{run.sequence}.txt"
+    write_kitti_poses(path, run.poses_cam0)
+    write_text_atomic(out_dir / "timing.json", json.dumps(run.timing(), indent=2) + "\n")
+    return path

@@ -1,0 +1,41 @@
+"""Training configuration: the paper's optimisation by default (spec architecture.md §7)."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, Field
+
+from dvlo.data.pairs import AugmentConfig
+
+
+class OptimConfig(BaseModel):
+    """Adam with coupled L2 weight decay (not AdamW), step decay with a floor (spec §7)."""
+
+    lr: float = 1e-3  # initial learning rate
+    betas: tuple[float, float] = (0.9, 0.999)
+    weight_decay: float = 1e-4  # coupled L2, as torch.optim.Adam applies it
+    # The public code also decays the loss weights k_x, k_q; keeping them out is our deliberate change (spec §7).
+    decay_loss_weights: bool = False
+    lr_decay: float = 0.7  # multiply the learning rate by this ...
+    lr_step_epochs: int = 13  # ... every this many epochs (the code's schedule; the paper's text says 200k steps)
+    lr_min: float = 1e-5  # floor
+    grad_clip: float | None = None  # max gradient norm; None = no clipping, as the paper
+
+
+class TrainConfig(BaseModel):
+    """Everything a run needs besides the model config; saved as config.json in the run folder."""
+
+    data: str = Field(..., description="KITTI odometry root")
+    train: list[str] = Field(default_factory=lambda: [f"{i:02d}" for i in range(7)])  # 00-06
+    val: list[str] = Field(default_factory=lambda: ["07"])  # model selection only, never test sequences
+    model: str = "paper"  # preset name or a JSON file of DVLOConfig fields
+    epochs: int = 301
+    batch_size: int = 8
+    workers: int = 2  # DataLoader worker processes
+    seed: int = 0
+    augment: AugmentConfig = AugmentConfig()
+    optim: OptimConfig = OptimConfig()
+    max_steps: int | None = None  # stop after this many optimiser steps in total (CPU budgets)
+    max_minutes: float | None = None  # stop cleanly, with a checkpoint, after this much wall time
+    checkpoint_every_steps: int | None = None  # also save mid-epoch, so a killed run resumes near where it was
+    val_every_epochs: int = 1
+    log_every_steps: int = 10

@@ -1,0 +1,77 @@
+"""Training pairs: ground truth in the LiDAR frame and augmentation that keeps it consistent (spec §7)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from dvlo.data.calib import Calib
+from dvlo.data.pairs import AugmentConfig, OdometryPairs, sample_augmentation, transform
+from test_kitti_io import CALIB
+
+
+class FakeSequence:
+    """A sequence whose scan i is a fixed world cloud seen from LiDAR pose i: exact ground truth by design."""
+
+    def __init__(self, n=4, seed=0):
+        rng = np.random.default_rng(seed)
+        self.name, self.calib = "99", CALIB
+        self.world = rng.uniform(-20, 20, size=(500, 3)).astype(np.float64)
+        self.lidar_poses = [np.eye(4)]
+        for _ in range(n - 1):
+            step = np.eye(4)
+            step[:3, :3] = Rotation.from_euler("z", rng.normal(0, 0.05)).as_matrix()
+            step[:3, 3] = [1.0 + rng.normal(0, 0.1), rng.normal(0, 0.05), 0.0]
+            self.lidar_poses.append(self.lidar_poses[-1] @ step)
+        # cam0 poses from LiDAR poses: P_i = Tr W_i Tr⁻¹ (both relative to frame 0).
+        self.poses = np.stack([CALIB.Tr @ W @ CALIB.Tr_inv for W in self.lidar_poses])
+        self.poses_path = "poses/99.txt"
+
+    def __len__(self):
+        return len(self.poses)
+
+    def scan(self, i):
+        local = transform(np.linalg.inv(self.lidar_poses[i]), self.world)
+        return np.concatenate((local, np.zeros((len(local), 1), np.float32)), 1)
+
+    def image(self, i):
+        return np.zeros((4, 4, 3), np.uint8)
+
+
+def _residual(s):
+    return np.abs(transform(s.T_gt, s.xyz1) - s.xyz2).max()
+
+
+def test_ground_truth_maps_frame_i_into_frame_i_minus_1():
+    pairs = OdometryPairs([FakeSequence()])
+    s0 = pairs[0]
+    np.testing.assert_allclose(s0.T_gt, np.eye(4), atol=1e-12)  # frame 0 pairs with itself
+    for k in range(1, len(pairs)):
+        assert _residual(pairs[k]) < 1e-4
+
+
+def test_augmentation_keeps_ground_truth_consistent_and_is_reproducible():
+    pairs = OdometryPairs([FakeSequence()], augment=AugmentConfig(), seed=3)
+    moved = 0
+    for k in range(len(pairs)):
+        s = pairs[k]
+        assert _residual(s) < 1e-3
+        moved += not np.allclose(s.xyz1, s.xyz1_cam_src) or not np.allclose(s.xyz2, s.xyz2_cam_src)
+    assert moved == len(pairs)
+    np.testing.assert_array_equal(pairs[2].xyz1, pairs[2].xyz1)
+    pairs.epoch = 1
+    a = pairs[2]
+    pairs.epoch = 0
+    assert not np.allclose(a.T_gt, pairs[2].T_gt)
+
+
+def test_augmentation_ranges():
+    rng = np.random.default_rng(0)
+    cfg = AugmentConfig()
+    Ts = np.stack([sample_augmentation(rng, cfg) for _ in range(2000)])
+    eul = Rotation.from_matrix(Ts[:, :3, :3]).as_euler("XYZ")  # intrinsic XYZ = Rx·Ry·Rz
+    assert np.abs(eul[:, :2]).max() <= 0.02 * np.pi / 4 + 1e-9
+    assert np.abs(eul[:, 2]).max() <= 0.1 * np.pi / 4 + 1e-9
+    assert np.abs(Ts[:, :3, 3]).max(0) == pytest.approx([1.0, 0.2, 0.15], abs=1e-9)  # clipping bites
+    assert Ts[:, 0, 3].std() == pytest.approx(0.5, rel=0.15)
