@@ -57,7 +57,11 @@ def test_augmentation_keeps_ground_truth_consistent_and_is_reproducible():
     for k in range(len(pairs)):
         s = pairs[k]
         assert _residual(s) < 1e-3
-        moved += not np.allclose(s.xyz1, s.xyz1_cam_src) or not np.allclose(s.xyz2, s.xyz2_cam_src)
+        # Exactly one frame moved, and undoing its augmentation gives the recorded points back.
+        assert np.allclose(s.aug1, np.eye(4)) != np.allclose(s.aug2, np.eye(4))
+        raw1 = transform(np.linalg.inv(s.aug1), s.xyz1)
+        assert np.abs(raw1 - pairs.sequences[0].scan(s.index)[:, :3]).max() < 1e-4
+        moved += 1
     assert moved == len(pairs)
     np.testing.assert_array_equal(pairs[2].xyz1, pairs[2].xyz1)
     pairs.epoch = 1

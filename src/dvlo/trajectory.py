@@ -66,8 +66,12 @@ def write_tum_poses(path: str | Path, poses: np.ndarray, times: np.ndarray | Non
 def read_tum_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Read a TUM file -> (times [n], poses [n, 4, 4]). Lines starting with # are comments."""
     path = Path(path)
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise DvloInputError(path, f"cannot read TUM file ({e.__class__.__name__})") from None
     rows = []
-    for k, line in enumerate(path.read_text().splitlines(), start=1):
+    for k, line in enumerate(lines, start=1):
         if not line.strip() or line.startswith("#"):
             continue
         try:
@@ -77,6 +81,8 @@ def read_tum_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         if len(values) != 8:
             raise DvloInputError(path, f"line {k}: expected 8 numbers (t x y z qx qy qz qw), found {len(values)}")
         rows.append(values)
+    if not rows:
+        raise DvloInputError(path, "no poses in file")
     arr = np.asarray(rows, dtype=np.float64)
     quat = arr[:, [7, 4, 5, 6]]  # -> (w, x, y, z)
     return arr[:, 0], se3.se3_from_qt(quat, arr[:, 1:4])

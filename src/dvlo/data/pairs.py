@@ -47,10 +47,10 @@ class PairSample:
 
     xyz1: np.ndarray  # [N1, 3] frame i (f1, source), possibly augmented
     xyz2: np.ndarray  # [N2, 3] frame i−1 (f2, target), possibly augmented
-    # The unaugmented points, from which point-to-pixel coordinates are computed (spec §7: images are not
-    # augmented geometrically, so the camera projection must use the points as recorded).
-    xyz1_cam_src: np.ndarray  # [N1, 3]
-    xyz2_cam_src: np.ndarray  # [N2, 3]
+    # The augmentation applied to each frame's points (identity if none). The model projects T_aug⁻¹·p into the
+    # image: images are not augmented geometrically, so pixel coordinates come from the points as recorded (§7).
+    aug1: np.ndarray  # [4, 4]
+    aug2: np.ndarray  # [4, 4]
     image1: np.ndarray  # [H1, W1, 3]
     image2: np.ndarray  # [H2, W2, 3]
     P2: np.ndarray  # [3, 4]
@@ -98,22 +98,23 @@ class OdometryPairs:
         image2 = image1 if j == i else seq.image(j)
         T_gt = self.ground_truth(s, i)
         a1, a2 = xyz1, xyz2
+        aug1, aug2 = np.eye(4), np.eye(4)
         if self.augment is not None:
             # One generator per (seed, epoch, sample): the same sample gets the same augmentation on resume and
             # in every DataLoader worker layout.
             rng = np.random.default_rng((self.seed, self.epoch, k))
             T_aug = sample_augmentation(rng, self.augment)
             if rng.random() < 0.5:  # augment f2: its points move by T_aug, so T_gt <- T_aug · T_gt
-                a2 = transform(T_aug, xyz2)
+                a2, aug2 = transform(T_aug, xyz2), T_aug
                 T_gt = T_aug @ T_gt
             else:  # augment f1: T_gt <- T_gt · T_aug⁻¹
-                a1 = transform(T_aug, xyz1)
+                a1, aug1 = transform(T_aug, xyz1), T_aug
                 T_gt = T_gt @ np.linalg.inv(T_aug)
         return PairSample(
             xyz1=np.ascontiguousarray(a1),
             xyz2=np.ascontiguousarray(a2),
-            xyz1_cam_src=xyz1,
-            xyz2_cam_src=xyz2,
+            aug1=aug1,
+            aug2=aug2,
             image1=image1,
             image2=image2,
             P2=seq.calib.P2,

@@ -81,7 +81,7 @@ def read_pfm(path: str | Path) -> np.ndarray:
     data = np.frombuffer(raw, dtype=f"{order}f4", count=width * height * channels, offset=offset)
     shape = (height, width, 3) if channels == 3 else (height, width)
     # Stored bottom-up: flip so that row 0 is the top of the image.
-    return (data.reshape(shape)).astype(np.float32)  # native byte order, a fresh writable copy
+    return np.flipud(data.reshape(shape)).astype(np.float32)  # native byte order, a fresh writable copy
 
 
 def encode_pfm(array: np.ndarray, little_endian: bool = True) -> bytes:

@@ -12,9 +12,7 @@ class OptimConfig(BaseModel):
 
     lr: float = 1e-3  # initial learning rate
     betas: tuple[float, float] = (0.9, 0.999)
-    weight_decay: float = 1e-4  # coupled L2, as torch.optim.Adam applies it
-    # The public code also decays the loss weights k_x, k_q; keeping them out is our deliberate change (spec §7).
-    decay_loss_weights: bool = False
+    weight_decay: float = 1e-4  # coupled L2, as torch.optim.Adam applies it (k_x, k_q: DVLOConfig.decay_loss_weights)
     lr_decay: float = 0.7  # multiply the learning rate by this ...
     lr_step_epochs: int = 13  # ... every this many epochs (the code's schedule; the paper's text says 200k steps)
     lr_min: float = 1e-5  # floor
