@@ -83,7 +83,9 @@ def write_sim_root(root: Path, seq: str = "00", n_frames: int = 3, n_points: int
     Point k of every scan is the same world point, so flow_velo = scan[i+1] − scan[i] exactly.
     """
     rng = np.random.default_rng(seed)
-    world = np.column_stack([rng.uniform(-8, 50, n_points), rng.uniform(-12, 12, n_points), rng.uniform(-2, 1, n_points)])
+    world = np.column_stack(
+        [rng.uniform(-8, 50, n_points), rng.uniform(-12, 12, n_points), rng.uniform(-2, 1, n_points)]
+    )
     scans = []
     for i in range(n_frames):
         R, t = rot_z(0.03 * i), np.array([1.0 * i, 0.1 * i, 0.0])  # LiDAR pose i in the world
@@ -98,7 +100,8 @@ def write_sim_root(root: Path, seq: str = "00", n_frames: int = 3, n_points: int
     for i in range(n_frames):
         refl = rng.random((n_points, 1)).astype(np.float32)
         write_scan(root / "sequences" / seq / "velodyne" / f"{i:06d}.bin", np.hstack([scans[i], refl]))
-        write_image(root / "sequences" / seq / "image_2" / f"{i:06d}.png", rng.integers(0, 256, (h, w, 3), dtype=np.uint8))
+        image = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+        write_image(root / "sequences" / seq / "image_2" / f"{i:06d}.png", image)
     for i in range(n_frames - 1):
         flow = (scans[i + 1] - scans[i]).astype(np.float32)
         depth = rng.uniform(2.0, 60.0, (h, w)).astype(np.float32)
@@ -265,7 +268,8 @@ def test_ground_truth_matches_hand_computation(tmp_path):
     assert checked == 4
     # The full-resolution builder, straight from arrays, agrees at a pixel.
     cl = build_clouds(arr["disp"][0], arr["disp"][1], arr["change"][0], arr["flow"][0], ThingsConfig())
-    p1, fl = hand_flow(float(arr["disp"][0, 3, 2]), float(arr["change"][0, 3, 2]), 2, 3, *map(float, arr["flow"][0, 3, 2]))
+    du, dv = map(float, arr["flow"][0, 3, 2])
+    p1, fl = hand_flow(float(arr["disp"][0, 3, 2]), float(arr["change"][0, 3, 2]), 2, 3, du, dv)
     np.testing.assert_allclose(cl.pc1.reshape(6, 8, 3)[3, 2], p1, rtol=1e-5)
     np.testing.assert_allclose(cl.flow3d.reshape(6, 8, 3)[3, 2], fl, rtol=1e-4, atol=1e-6)
 
@@ -435,7 +439,11 @@ def test_sim_2d_flow_masks_and_occlusion(tmp_path):
     # Per point: the occlusion PNG at the point's pixel (or the target leaving the view).
     uv = np.floor(s.pc1 @ s.K.T / s.pc1[:, 2:3] + 0.5).astype(int)
     from_png = truth["occ"][0][uv[:, 1], uv[:, 0]]
-    assert (s.occ3d >= from_png).all()
+    target = s.pc1 + s.flow3d  # in camera frame i+1
+    tuv = np.floor(target @ s.K.T / target[:, 2:3] + 0.5)
+    gone = (target[:, 2] <= 0) | (tuv[:, 0] < 0) | (tuv[:, 0] > 29) | (tuv[:, 1] < 0) | (tuv[:, 1] > 19)
+    np.testing.assert_array_equal(s.occ3d, from_png | gone)
+    assert from_png.any() and (~from_png).any()
     np.testing.assert_array_equal(SimFlowDataset(tmp_path)[0].pc1, s.pc1)  # val: fixed, seed 0
 
 
@@ -452,3 +460,15 @@ def test_sim_bad_extras(tmp_path):
         SimFlowDataset(tmp_path)
     with pytest.raises(DvloInputError, match="'07'"):
         SimFlowDataset(tmp_path, ["07"])
+
+
+def test_collate_stacks_the_contract(tmp_path):
+    from dvlo.flow.sample import collate_flow
+
+    write_things_split(tmp_path)
+    ds = FlyingThings3DSubset(tmp_path, "val", ThingsConfig(sampling=SamplingConfig(n_points=32)))
+    b = collate_flow([ds[0], ds[1]])
+    assert b["name"] == ["val/0000000", "val/0000001"]
+    assert tuple(b["pc1"].shape) == (2, 32, 3) and tuple(b["flow2d"].shape) == (2, 6, 8, 2)
+    assert tuple(b["image1"].shape) == (2, 6, 8, 3) and tuple(b["K"].shape) == (2, 3, 3)
+    assert "moving" not in b  # FlyingThings3D has no moving mask

@@ -11,6 +11,7 @@ import torch.nn.functional as F
 from dvlo.model.global_fuser import AdaptiveGlobalFuser, build_global_fuser
 from dvlo.model.image_pyramid import ImagePyramid, pyramid_shapes
 from dvlo.model.local_fuser import (
+    AttentionLocalFuser,
     ClusterLocalFuser,
     NoLocalFuser,
     build_local_fuser,
@@ -165,6 +166,36 @@ def test_cluster_dummies_never_win_and_empty_regions_stay_unassigned():
                 assert fus[b].flatten()[block.flatten()].all()  # only real, fusable centres are ever assigned
                 if n == 1:
                     assert block.unique().numel() == 1
+
+
+def test_attention_matches_brute_force_reference():
+    img, uv, fus, input_hw, fold, _ = _tiny_case(seed=2)
+    torch.manual_seed(0)
+    m = AttentionLocalFuser(4, fold, head_dim=2).double()  # 2 heads
+    with torch.no_grad():
+        got = m(img, uv, fus, input_hw)
+        bsz, c, hi, wi = img.shape
+        rh, rw = -(-hi // fold[0]), -(-wi // fold[1])
+        k_map, v_map = m.k(img), m.v(img)
+        want = torch.zeros_like(got)
+        for b, h, w in fus.nonzero().tolist():
+            x = (float(uv[b, h, w, 0]) + 0.5) * wi / input_hw[1] - 0.5
+            y = (float(uv[b, h, w, 1]) + 0.5) * hi / input_hw[0] - 0.5
+            f_c = _bilinear_border(img[b], x, y)
+            ry = min(max(int(math.floor(y + 0.5)), 0), hi - 1) // rh
+            rx = min(max(int(math.floor(x + 0.5)), 0), wi - 1) // rw
+            rows, cols = range(ry * rh, min((ry + 1) * rh, hi)), range(rx * rw, min((rx + 1) * rw, wi))
+            pix = [(i, j) for i in rows for j in cols]  # the real pixels of the centre's region
+            keys = torch.stack([k_map[b, :, i, j] for i, j in pix])  # [P, C]
+            vals = torch.stack([v_map[b, :, i, j] for i, j in pix])  # [P, C]
+            q = m.q(f_c)
+            heads = []
+            for hd in range(2):
+                sl = slice(2 * hd, 2 * hd + 2)
+                att = torch.softmax(keys[:, sl] @ q[sl] / math.sqrt(2), dim=0)  # softmax over the region
+                heads.append(att @ vals[:, sl])
+            want[b, :, h, w] = m.proj(f_c + m.out(torch.cat(heads)))
+    torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-10)
 
 
 def test_group_centres_is_dynamic():

@@ -16,6 +16,7 @@ from dvlo.cli import flow as _flow  # noqa: E402,F401
 from dvlo.cli import evaluate as _evaluate  # noqa: E402,F401
 from dvlo.cli import convert_raw as _convert_raw  # noqa: E402,F401
 from dvlo.cli import odometry as _odometry  # noqa: E402,F401
+from dvlo.cli import train as _train  # noqa: E402,F401
 
 
 def main(argv: list[str] | None = None) -> None:

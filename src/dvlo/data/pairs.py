@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dvlo.data.calib import Calib
 from dvlo.data.kitti import KittiOdometrySequence
 from dvlo.errors import DvloInputError
 from dvlo.geometry import numpy_se3 as se3
@@ -53,8 +54,7 @@ class PairSample:
     aug2: np.ndarray  # [4, 4]
     image1: np.ndarray  # [H1, W1, 3]
     image2: np.ndarray  # [H2, W2, 3]
-    P2: np.ndarray  # [3, 4]
-    Tr: np.ndarray  # [4, 4] velodyne -> cam0
+    calib: Calib  # the sequence's calibration (P2, Tr)
     T_gt: np.ndarray  # [4, 4] float64, maps f1 points into f2's frame
     sequence: str = ""
     index: int = 0  # i
@@ -117,8 +117,7 @@ class OdometryPairs:
             aug2=aug2,
             image1=image1,
             image2=image2,
-            P2=seq.calib.P2,
-            Tr=seq.calib.Tr,
+            calib=seq.calib,
             T_gt=T_gt,
             sequence=seq.name,
             index=i,

@@ -46,12 +46,12 @@ def open_flow_dataset(root: str | Path, fmt: DataFormat, split: str, config=None
     if fmt == "things":
         from dvlo.flow.things import FlyingThings3DSubset, ThingsConfig
 
-        return FlyingThings3DSubset(root, split, config or ThingsConfig(), sampling="val")
+        return FlyingThings3DSubset(root, split, config or ThingsConfig(), mode="val")
     if fmt == "sim":
         from dvlo.flow.sim import SimFlowConfig, SimFlowDataset
 
         sequences = None if split == "all" else [s.strip() for s in split.split(",") if s.strip()]
-        return SimFlowDataset(root, sequences, config or SimFlowConfig(), sampling="val")
+        return SimFlowDataset(root, sequences, config or SimFlowConfig(), mode="val")
     raise ValueError(f"unknown flow data format {fmt!r}")
 
 
@@ -61,7 +61,8 @@ def evaluate_flow(
     """Run `predictor` on the first `limit` pairs (all by default) of `dataset`; pooled metrics and counts."""
     n = len(dataset) if limit is None else min(int(limit), len(dataset))
     metrics = FlowMetrics()
-    for i in tqdm(range(n), desc=desc, unit="pair", disable=not progress or n < 2):
+    # disable=None: no bar when stderr is not a terminal, so a log keeps one line per error.
+    for i in tqdm(range(n), desc=desc, unit="pair", disable=None if progress and n > 1 else True):
         sample = dataset[i]
         metrics.update_sample(sample, predictor(sample))
     return metrics.result()

@@ -73,19 +73,23 @@ def project(points: np.ndarray, K: np.ndarray, h: int, w: int) -> tuple[np.ndarr
 
 
 class SimFlowDataset:
-    """All pairs (i -> i+1) of the given simulated sequences (default: every sequence with extras), in order."""
+    """All pairs (i -> i+1) of the given simulated sequences (default: every sequence with extras), in order.
+
+    `mode` is the sampling rule (sample.PointSampler): "val" (fixed, seed 0, the default) or "train" (random draws
+    seeded by `seed`; None: OS entropy).
+    """
 
     def __init__(
         self,
         root: str | Path,
         sequences: list[str] | None = None,
         config: SimFlowConfig = SimFlowConfig(),
-        sampling: SamplingMode = "val",
+        mode: SamplingMode = "val",
         seed: int | None = None,
     ):
         self.root = Path(root)
         self.config = config
-        self.sampler = PointSampler(config.sampling, sampling, seed)
+        self.sampler = PointSampler(config.sampling, mode, seed)
         extras = self.root / "extras"
         if not extras.is_dir():
             raise DvloInputError(extras, "no scene-flow extras folder (write them with `dvlo simulate --with-flow`)")

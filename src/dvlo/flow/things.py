@@ -105,7 +105,8 @@ def build_clouds(
 class FlyingThings3DSubset:
     """One split of the FlyingThings3D subset as `FlowSample`s; the layout is checked when it is opened.
 
-    `sampling` defaults to "train" for the train split and "val" otherwise; evaluation passes "val" explicitly.
+    `mode` is the sampling rule (sample.PointSampler): "train" (random draws) for the train split and "val" (fixed,
+    seed 0) otherwise, unless given; evaluation passes "val". `seed` seeds the training draws (None: OS entropy).
     """
 
     def __init__(
@@ -113,7 +114,7 @@ class FlyingThings3DSubset:
         root: str | Path,
         split: str = "val",
         config: ThingsConfig = ThingsConfig(),
-        sampling: SamplingMode | None = None,
+        mode: SamplingMode | None = None,
         seed: int | None = None,
     ):
         self.root = Path(root)
@@ -122,14 +123,16 @@ class FlyingThings3DSubset:
         self.dir = self.root / split
         if not self.dir.is_dir():
             raise DvloInputError(self.dir, f"split folder not found (expected ROOT/{split}/{IMAGES}/... )")
-        mode: SamplingMode = sampling if sampling is not None else ("train" if split == "train" else "val")
+        mode = mode if mode is not None else ("train" if split == "train" else "val")
         self.sampler = PointSampler(config.sampling, mode, seed)
         self.pairs = self._find_pairs()
 
     def _names(self, sub: Path, suffixes: tuple[str, ...]) -> dict[str, Path]:
         folder = self.dir / sub
         if not folder.is_dir():
-            raise DvloInputError(folder, "folder not found (FlyingThings3D subset layout, see `dvlo flow --help`)")
+            raise DvloInputError(
+                folder, "folder not found (FlyingThings3D subset layout, see `dvlo flow evaluate --help`)"
+            )
         out: dict[str, Path] = {}
         for p in sorted(folder.iterdir()):
             if p.suffix.lower() in suffixes and p.stem.isdigit():

@@ -62,7 +62,9 @@ class GridInputs:
 
 def normalise_image(image: np.ndarray | Tensor) -> Tensor:
     """HxWx3 uint8 -> [3, H, W] float32 ImageNet-normalised."""
-    x = torch.as_tensor(np.asarray(image)).permute(2, 0, 1).float().div_(255.0)  # [3, H, W]
+    a = np.asarray(image)
+    a = a if a.flags.writeable else a.copy()  # torch refuses to share read-only numpy memory
+    x = torch.as_tensor(a).permute(2, 0, 1).float().div_(255.0)  # [3, H, W]
     mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
     std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
     return (x - mean) / std
@@ -79,8 +81,10 @@ def batch_frames(
     """Collate frames: scans `[N_b, 3|4]` (reflectance dropped), images `[H_b, W_b, 3]` uint8, one Calib each."""
     B = len(scans)
     pts = [torch.as_tensor(np.asarray(s, dtype=np.float32)[:, :3]) for s in scans]
-    lengths = torch.tensor([p.shape[0] for p in pts])
+    if max(p.shape[0] for p in pts) == 0:  # all scans empty: one invalid dummy point keeps every shape non-empty
+        pts[0] = torch.zeros(1, 3)
     points = torch.nn.utils.rnn.pad_sequence(pts, batch_first=True)  # [B, N, 3]
+    lengths = torch.tensor([len(s) for s in scans])
     valid = torch.arange(points.shape[1])[None] < lengths[:, None]  # [B, N]
     calibs = [calibs] * B if isinstance(calibs, Calib) else list(calibs)
     P2 = torch.as_tensor(np.stack([c.P2 for c in calibs]), dtype=torch.float32)  # [B, 3, 4]
@@ -88,9 +92,11 @@ def batch_frames(
     Hp, Wp = config.image_hw
     image = None
     hw = torch.tensor([[Hp, Wp]] * B, dtype=torch.float32)
-    if images is not None and config.modality == "fused":
+    if config.modality == "fused":
         image = torch.zeros(B, 3, Hp, Wp)  # zero after normalisation = the mean colour, in the padding
-        for b, im in enumerate(images):
+        if images is None:  # no camera: an empty image, so no point is fusable (F_L is zero everywhere)
+            hw.zero_()
+        for b, im in enumerate([] if images is None else images):
             x = normalise_image(im)[:, :Hp, :Wp]  # [3, h, w], cropped if larger than the padded size
             image[b, :, : x.shape[1], : x.shape[2]] = x
             hw[b, 0], hw[b, 1] = x.shape[1], x.shape[2]

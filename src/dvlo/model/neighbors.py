@@ -121,10 +121,11 @@ def window_candidates(
     """
     B = src_xyz.shape[0]
     S, L = table.shape
-    flat = table.clamp_min(0).reshape(-1)  # [S·L]
-    nbr = src_xyz.index_select(2, flat).view(B, 3, S, L)  # [B, 3, S, L]: the table is shared by the batch
+    flat = table.clamp_min(0).reshape(1, 1, S * L)  # [1, 1, S·L]
+    # gather with an expanded index: several times faster on CPU than index_select along the last dim (profiled).
+    nbr = src_xyz.gather(2, flat.expand(B, 3, S * L)).view(B, 3, S, L)  # [B, 3, S, L]
     d2 = (nbr - ctr_xyz[:, :, None, :]).square().sum(1)  # [B, S, L]
-    ok = src_valid.index_select(1, flat).view(B, S, L) & (table >= 0)  # [B, S, L]
+    ok = src_valid.gather(1, flat[0].expand(B, S * L)).view(B, S, L) & (table >= 0)  # [B, S, L]
     if radius is not None:
         ok = ok & (d2 <= radius * radius)
     return Window(table[None], ok, d2)

@@ -280,7 +280,7 @@ def _poles(mb, rng, road, a, b, objs, side, spacing, height, p_sign):
 
 def _trees(mb, rng, road, a, b, objs, side, spacing, offset, p):
     s = np.arange(a + rng.uniform(0, spacing), b, spacing)
-    s = s[rng.random(len(s)) < p] + rng.uniform(-0.3, 0.3, 0) if len(s) else s
+    s = s[rng.random(len(s)) < p]
     n = len(s)
     if n == 0:
         return

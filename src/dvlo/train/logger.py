@@ -9,15 +9,12 @@ from pathlib import Path
 class RunLogger:
     """Appends to runs/NAME/log.csv (header written once) and runs/NAME/tb/. Resume-safe: it only appends."""
 
-    def __init__(self, run_dir: str | Path, enabled: bool = True):
+    def __init__(self, run_dir: str | Path, fields: list[str], enabled: bool = True):
         self.enabled = enabled
         self.run_dir = Path(run_dir)
         self._tb = None
         self.csv_path = self.run_dir / "log.csv"
-        self._fields: list[str] | None = None
-        if enabled and self.csv_path.exists():
-            with self.csv_path.open() as f:
-                self._fields = next(csv.reader(f), None)
+        self._fields = ["step", *fields]  # fixed up front: training and validation rows share one header
 
     def log(self, step: int, values: dict[str, float]) -> None:
         if not self.enabled:
@@ -30,12 +27,11 @@ class RunLogger:
             if v is not None:
                 self._tb.add_scalar(k, v, step)
         row = {"step": step, **values}
-        if self._fields is None:
-            self._fields = list(row)
+        if not self.csv_path.exists():
+            self.run_dir.mkdir(parents=True, exist_ok=True)
             with self.csv_path.open("w", newline="") as f:
                 csv.writer(f).writerow(self._fields)
         with self.csv_path.open("a", newline="") as f:
-            # Columns that appear later (validation) go in by name; missing ones stay empty.
             csv.writer(f).writerow(["" if row.get(k) is None else row.get(k) for k in self._fields])
         self._tb.flush()
 

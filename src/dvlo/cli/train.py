@@ -1,0 +1,82 @@
+"""`dvlo train`: train DVLO on KITTI-layout sequences (real KITTI or simulated)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from dvlo.cli.app import app
+
+
+def parse_sequences(text: str) -> list[str]:
+    """'00-06' -> 00..06; '00,02,05' -> those; mixed '00-02,07' works too. Names keep their width."""
+    from dvlo.errors import DvloInputError
+
+    out: list[str] = []
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        if "-" in part:
+            a, b = part.split("-", 1)
+            if not (a.isdigit() and b.isdigit()) or int(a) > int(b):
+                raise DvloInputError(None, f"bad sequence range {part!r}: use e.g. 00-06")
+            out += [f"{i:0{len(a)}d}" for i in range(int(a), int(b) + 1)]
+        else:
+            out.append(part)
+    return out
+
+
+@app.command(
+    "train",
+    epilog=(
+        "Examples:\n\n"
+        "  dvlo train --data data/sim --train 00-06 --val 07 --config small --out runs/small\n\n"
+        "  dvlo train --data data/sim --train 00-06 --val 07 --config small --out runs/small --resume\n\n"
+        "  torchrun --nproc_per_node=4 -m dvlo train --data /data/kitti --train 00-06 --val 07 --out runs/paper"
+    ),
+)
+def train_cmd(
+    data: Path = typer.Option(..., "--data", help="KITTI odometry root with poses/."),
+    train: str = typer.Option("00-06", "--train", help="Training sequences, e.g. 00-06 or 00,02."),
+    val: str = typer.Option("07", "--val", help="Validation sequences: the best checkpoint is chosen on these."),
+    config: str = typer.Option("paper", "--config", help="paper, small, or a JSON file of model config fields."),
+    out: Path = typer.Option(..., "--out", help="Run folder (config.json, state.pt, last.pt, best.pt, logs)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
+    epochs: int = typer.Option(301, "--epochs", help="Epochs (paper: 301)."),
+    batch_size: int = typer.Option(8, "--batch-size", help="Pairs per step and process (paper: 8)."),
+    lr: float = typer.Option(1e-3, "--lr", help="Initial learning rate (paper: 1e-3)."),
+    lr_step_epochs: int = typer.Option(13, "--lr-step-epochs", help="Decay x0.7 every this many epochs."),
+    workers: int = typer.Option(2, "--workers", help="DataLoader worker processes."),
+    seed: int = typer.Option(0, "--seed"),
+    max_steps: int = typer.Option(None, "--max-steps", help="Stop (with a checkpoint) after this many steps."),
+    max_minutes: float = typer.Option(None, "--max-minutes", help="Stop (with a checkpoint) after this long."),
+    checkpoint_every: int = typer.Option(None, "--checkpoint-every", help="Also save every N steps."),
+    no_augment: bool = typer.Option(False, "--no-augment", help="Turn off the paper's rigid augmentation."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+) -> None:
+    """Train on pairs (i, i-1) with the paper's loss, augmentation and optimiser; checkpoint every epoch."""
+    import json
+
+    from dvlo.data.pairs import AugmentConfig
+    from dvlo.errors import DvloInputError
+    from dvlo.train.config import OptimConfig, TrainConfig
+    from dvlo.train.trainer import Trainer
+
+    if resume:
+        saved = out / "config.json"
+        if not saved.is_file():
+            raise DvloInputError(saved, "nothing to resume: no run folder config")
+        cfg = TrainConfig.model_validate(json.loads(saved.read_text())["train"])
+    else:
+        cfg = TrainConfig(
+            data=str(data), train=parse_sequences(train), val=parse_sequences(val), model=config, epochs=epochs,
+            batch_size=batch_size, workers=workers, seed=seed, max_steps=max_steps, max_minutes=max_minutes,
+            checkpoint_every_steps=checkpoint_every, augment=AugmentConfig(enabled=not no_augment),
+            optim=OptimConfig(lr=lr, lr_step_epochs=lr_step_epochs),
+        )
+    if resume:  # a resumed run may get a new time or step budget
+        cfg = cfg.model_copy(update={"max_steps": max_steps, "max_minutes": max_minutes})
+    trainer = Trainer(cfg, out, resume=resume, device=device)
+    result = trainer.fit()
+    if trainer.dist.is_main:
+        typer.echo(f"stopped after epoch {result['epoch']}, step {result['global_step']} ({result['stopped']}); "
+                   f"best validation t_rel {result['best_val_t_rel']}; run folder {out}")

@@ -1,0 +1,121 @@
+"""Streaming odometry for robots: feed frames one at a time, get the pose of each LiDAR frame in the first one.
+
+```python
+from dvlo import Odometry
+odo = Odometry.from_checkpoint("dvlo.pt", calib="calib.txt", device="cuda")
+for scan, image in frames:            # scan N×3 or N×4 float, image H×W×3 uint8
+    T = odo.step(scan, image)         # 4×4 pose of this LiDAR frame in the first LiDAR frame
+write_kitti_poses("est.txt", odo.poses_cam0)   # camera-0 trajectory, as KITTI poses/XX.txt
+```
+
+Every frame is encoded once (`DVLO.encode`); the previous frame's features are kept, so a step costs one encoding
+plus one `DVLO.estimate`. The network predicts T(i), mapping LiDAR points of frame i into frame i−1 (spec
+architecture.md conventions); poses chain as W_i = W_{i−1} · T(i), with W_0 = I.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dvlo.checkpoint import load_checkpoint
+from dvlo.data.calib import Calib, read_calib
+from dvlo.errors import DvloInputError
+from dvlo.model.config import DVLOConfig
+from dvlo.model.dvlo import DVLO
+from dvlo.model.inputs import batch_frames
+from dvlo.model.set_conv import PointLevel
+
+
+def lidar_to_cam0_poses(poses_lidar: np.ndarray, calib: Calib) -> np.ndarray:
+    """Chained LiDAR poses `[n, 4, 4]` -> camera-0 poses: T_cam = Tr · T_lidar · Tr⁻¹ (evaluation.md, Frames).
+
+    Conjugating every W_i by Tr is the same as converting each relative motion and chaining in the camera frame.
+    """
+    return calib.Tr @ np.asarray(poses_lidar, dtype=np.float64) @ calib.Tr_inv
+
+
+class Odometry:
+    """Frame-by-frame DVLO. Holds the previous frame's encoding and the chained poses."""
+
+    def __init__(self, model: DVLO, calib: Calib, device: torch.device | str = "cpu"):
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.calib = calib
+        self.config: DVLOConfig = model.config
+        self._prev: list[PointLevel] | None = None
+        self._poses: list[np.ndarray] = []
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        path: str | Path | None,
+        calib: str | Path | Calib = "calib.txt",
+        device: torch.device | str = "cpu",
+        config: DVLOConfig | None = None,
+    ) -> "Odometry":
+        """Load a trained model (`path`), or build a freshly initialised one (`path=None`, paper config unless
+        `config` is given). With both, the checkpoint must have been trained with `config`."""
+        calib = calib if isinstance(calib, Calib) else read_calib(calib)
+        if path is None:
+            model = DVLO(config if config is not None else DVLOConfig.paper())
+        else:
+            model, _ = load_checkpoint(path, expected_config=config, device=device)
+        return cls(model, calib, device)
+
+    def reset(self) -> None:
+        """Start a new trajectory: the next step returns the identity again."""
+        self._prev, self._poses = None, []
+
+    def step(self, scan: np.ndarray, image: np.ndarray | None = None) -> np.ndarray:
+        """One frame -> its 4×4 float64 pose in the first frame (identity on the first call)."""
+        scan = _check_scan(scan)
+        image = _check_image(image)
+        with torch.inference_mode():
+            batch = batch_frames([scan], None if image is None else [image], self.calib, self.config,
+                                 device=self.device)
+            feat = self.model.encode(batch)
+            if self._prev is None:
+                pose = np.eye(4)
+            else:
+                T = self.model.estimate(feat, self._prev).matrix[0]  # frame i -> frame i−1
+                pose = self._poses[-1] @ T.double().cpu().numpy()
+        self._prev = feat
+        self._poses.append(pose)
+        return pose.copy()
+
+    @property
+    def poses(self) -> np.ndarray:
+        """LiDAR-frame poses so far, `[n, 4, 4]`, in the first LiDAR frame."""
+        return np.stack(self._poses) if self._poses else np.zeros((0, 4, 4))
+
+    @property
+    def poses_cam0(self) -> np.ndarray:
+        """The same trajectory as camera-0 poses (what KITTI poses/XX.txt and the devkit use)."""
+        return lidar_to_cam0_poses(self.poses, self.calib)
+
+
+def _check_scan(scan: np.ndarray) -> np.ndarray:
+    a = np.asarray(scan)
+    if a.ndim != 2 or a.shape[1] not in (3, 4):
+        raise DvloInputError(None, f"scan must be an N×3 or N×4 array, got shape {a.shape}")
+    if not np.issubdtype(a.dtype, np.number):
+        raise DvloInputError(None, f"scan must hold numbers, got dtype {a.dtype}")
+    a = a[:, :3].astype(np.float32, copy=False)
+    if not np.isfinite(a).all():
+        raise DvloInputError(None, "scan holds NaN or inf")
+    return a
+
+
+def _check_image(image: np.ndarray | None) -> np.ndarray | None:
+    if image is None:
+        return None
+    a = np.asarray(image)
+    if a.ndim != 3 or a.shape[2] != 3 or a.dtype != np.uint8:
+        raise DvloInputError(None, f"image must be an H×W×3 uint8 array, got shape {a.shape} dtype {a.dtype}")
+    return a
+
+
+__all__ = ["Odometry", "lidar_to_cam0_poses"]

@@ -1,0 +1,234 @@
+"""One linear training loop (nanoGPT style): data, model, optimiser, then epochs of steps with logging,
+validation on the validation sequences only, and atomic checkpoints that resume exactly.
+
+Run folder:
+    runs/NAME/config.json   TrainConfig + DVLOConfig as used
+    runs/NAME/state.pt      everything to resume (overwritten; small enough to commit)
+    runs/NAME/last.pt       deployable checkpoint of the newest weights (dvlo.checkpoint format)
+    runs/NAME/best.pt       ... of the epoch with the best validation t_rel (never chosen on test sequences)
+    runs/NAME/log.csv, runs/NAME/tb/   every loss term, k_x, k_q, learning rate, validation t_rel / r_rel
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from dvlo.data.kitti import KittiOdometrySequence
+from dvlo.data.pairs import OdometryPairs, PairSample
+from dvlo.errors import DvloInputError
+from dvlo.fileio import write_text_atomic
+from dvlo.train.config import TrainConfig
+from dvlo.train.distributed import DistInfo, barrier, device_for, init_distributed, shutdown
+from dvlo.train.logger import RunLogger
+from dvlo.train.sampler import EpochSampler
+from dvlo.train.state import load_state, rng_state, save_state, set_rng_state
+
+LOG_FIELDS = ["epoch", "lr", "loss", "k_x", "k_q"] + [f"l{l}_{k}" for l in range(4) for k in "tq"] + [
+    "pairs_per_s", "val_t_rel", "val_r_rel", "val_ate"]
+
+
+def resolve_model_config(spec: str):
+    """`paper`, `small`, or a JSON file of DVLOConfig fields."""
+    from dvlo.model.config import PRESETS, DVLOConfig
+
+    if spec in PRESETS:
+        return PRESETS[spec]()
+    path = Path(spec)
+    if not path.is_file():
+        raise DvloInputError(path, f"not a preset ({', '.join(PRESETS)}) and no such config file")
+    try:
+        return DVLOConfig.from_json(path.read_text())
+    except ValueError as e:
+        raise DvloInputError(path, f"invalid model config: {str(e).splitlines()[0]}") from None
+
+
+def lr_at_epoch(cfg: TrainConfig, epoch: int) -> float:
+    """lr · decay^(epoch // step), floored (spec §7)."""
+    o = cfg.optim
+    return max(o.lr * o.lr_decay ** (epoch // o.lr_step_epochs), o.lr_min)
+
+
+def collate(samples: list[PairSample]) -> list[PairSample]:
+    return samples  # frames of different N are padded by dvlo.model.inputs.batch_frames
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, run_dir: str | Path, resume: bool = False, device: str = "cpu",
+                 progress: bool = True):
+        from dvlo.model import DVLO
+
+        self.cfg, self.run_dir, self.progress = cfg, Path(run_dir), progress
+        self.dist: DistInfo = init_distributed(device)
+        self.device = device_for(device, self.dist)
+        self.model_cfg = resolve_model_config(cfg.model)
+        # load: every sequence is validated before the first step
+        train_seqs = [KittiOdometrySequence(cfg.data, s) for s in cfg.train]
+        self.val_seqs = [KittiOdometrySequence(cfg.data, s) for s in cfg.val]
+        overlap = set(cfg.train) & set(cfg.val)
+        if overlap:
+            raise DvloInputError(Path(cfg.data), f"sequences {sorted(overlap)} are in both --train and --val")
+        self.pairs = OdometryPairs(train_seqs, cfg.augment, seed=cfg.seed)
+        self.sampler = EpochSampler(len(self.pairs), cfg.seed, self.dist.rank, self.dist.world)
+        self.steps_per_epoch = len(self.sampler) // cfg.batch_size
+        if self.steps_per_epoch == 0:
+            raise DvloInputError(Path(cfg.data), f"{len(self.pairs)} training pairs cannot fill one batch of "
+                                                 f"{cfg.batch_size} on each of {self.dist.world} process(es)")
+
+        torch.manual_seed(cfg.seed)
+        self.model = DVLO(self.model_cfg).to(self.device)
+        self.optimizer = torch.optim.Adam(self.model.param_groups(cfg.optim.weight_decay), lr=cfg.optim.lr,
+                                          betas=cfg.optim.betas)
+        self.ddp = self.model
+        if self.dist.enabled:
+            self.ddp = torch.nn.parallel.DistributedDataParallel(
+                self.model, device_ids=[self.dist.local_rank] if self.device.type == "cuda" else None)
+        self.epoch, self.step_in_epoch, self.global_step = 0, 0, 0
+        self.best_t_rel = math.inf
+        self.logger = RunLogger(self.run_dir, fields=LOG_FIELDS, enabled=self.dist.is_main)
+        if resume:
+            self._load(self.run_dir / "state.pt")
+        elif self.dist.is_main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            write_text_atomic(self.run_dir / "config.json", json.dumps(
+                {"train": cfg.model_dump(mode="json"), "model": self.model_cfg.to_dict()}, indent=2) + "\n")
+
+    # ---- state -----------------------------------------------------------------------------------------------
+    def _state(self) -> dict:
+        return {
+            "model": self.model.state_dict(),
+            "model_config": self.model_cfg.to_json(),
+            "optimizer": self.optimizer.state_dict(),
+            "epoch": self.epoch,
+            "step_in_epoch": self.step_in_epoch,
+            "global_step": self.global_step,
+            "best_t_rel": self.best_t_rel,
+            "rng": rng_state(),
+        }
+
+    def _load(self, path: Path) -> None:
+        state = load_state(path)
+        if state["model_config"] != self.model_cfg.to_json():
+            raise DvloInputError(path, "the run's model config differs from the one asked for; resume with the "
+                                       "same --config")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.epoch, self.step_in_epoch = state["epoch"], state["step_in_epoch"]
+        self.global_step, self.best_t_rel = state["global_step"], state["best_t_rel"]
+        set_rng_state(state["rng"])
+
+    def save(self) -> None:
+        from dvlo.checkpoint import save_checkpoint
+
+        if self.dist.is_main:
+            save_state(self.run_dir / "state.pt", self._state())
+            save_checkpoint(self.run_dir / "last.pt", self.model, meta=self._meta())
+        barrier(self.dist)
+
+    def _meta(self) -> dict:
+        return {"epoch": self.epoch, "global_step": self.global_step, "data": self.cfg.data,
+                "train": self.cfg.train, "val": self.cfg.val}
+
+    # ---- one step --------------------------------------------------------------------------------------------
+    def train_step(self, samples: list[PairSample]) -> dict[str, float]:
+        from dvlo.model.inputs import batch_frames
+
+        calibs = [s.calib for s in samples]
+        source = batch_frames([s.xyz1 for s in samples], [s.image1 for s in samples], calibs, self.model_cfg,
+                              aug=np.stack([s.aug1 for s in samples]), device=self.device)
+        target = batch_frames([s.xyz2 for s in samples], [s.image2 for s in samples], calibs, self.model_cfg,
+                              aug=np.stack([s.aug2 for s in samples]), device=self.device)
+        T_gt = torch.as_tensor(np.stack([s.T_gt for s in samples]), dtype=torch.float32, device=self.device)
+        out = self.ddp(source, target)
+        loss, parts = self.model.compute_loss(out, T_gt)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.cfg.optim.grad_clip is not None:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.optim.grad_clip)
+        self.optimizer.step()
+        parts["loss"] = parts.pop("total")
+        parts["k_x"], parts["k_q"] = float(self.model.loss.k_x), float(self.model.loss.k_q)
+        return parts
+
+    # ---- validation: whole sequences through the streaming odometry, as a user runs them ---------------------
+    @torch.no_grad()
+    def validate(self) -> dict[str, float | None]:
+        from dvlo.metrics.report import evaluate_trajectories
+        from dvlo.odometry import Odometry
+        from dvlo.pipeline import run_sequence
+
+        self.model.eval()
+        pairs = {}
+        for seq in self.val_seqs:
+            odo = Odometry(self.model, seq.calib, device=self.device)
+            run = run_sequence(seq, odo, "dvlo", str(self.device), progress=False)
+            pairs[seq.name] = (seq.poses, run.poses_cam0)
+        self.model.train()
+        m = evaluate_trajectories(pairs, plot=False)["mean"]
+        return {"val_t_rel": m.get("t_rel"), "val_r_rel": m.get("r_rel"), "val_ate": m.get("ate_rmse")}
+
+    # ---- the loop --------------------------------------------------------------------------------------------
+    def fit(self) -> dict:
+        cfg, start = self.cfg, time.monotonic()
+        stopped = None
+        self.model.train()
+        while self.epoch < cfg.epochs and stopped is None:
+            for group in self.optimizer.param_groups:
+                group["lr"] = lr_at_epoch(cfg, self.epoch)
+            self.pairs.epoch = self.epoch
+            self.sampler.set_epoch(self.epoch, start=self.step_in_epoch * cfg.batch_size)
+            # A generator of its own: creating a loader must not draw from the global RNG, or a resumed run's
+            # dropout would differ from the uninterrupted one.
+            loader = DataLoader(self.pairs, batch_size=cfg.batch_size, sampler=self.sampler, drop_last=True,
+                                num_workers=cfg.workers, collate_fn=collate,
+                                generator=torch.Generator().manual_seed(cfg.seed * 7919 + self.epoch))
+            bar = tqdm(loader, desc=f"epoch {self.epoch}", unit="batch", initial=self.step_in_epoch,
+                       total=self.steps_per_epoch, disable=not (self.progress and self.dist.is_main))
+            t_last, n_last = time.monotonic(), 0
+            for samples in bar:
+                parts = self.train_step(samples)
+                self.step_in_epoch += 1
+                self.global_step += 1
+                n_last += len(samples) * self.dist.world
+                bar.set_postfix(loss=f"{parts['loss']:.3f}")
+                if self.global_step % cfg.log_every_steps == 0:
+                    now = time.monotonic()
+                    parts["pairs_per_s"] = n_last / max(now - t_last, 1e-9)
+                    t_last, n_last = now, 0
+                    self.logger.log(self.global_step, {"epoch": self.epoch,
+                                                       "lr": self.optimizer.param_groups[0]["lr"], **parts})
+                if cfg.max_steps is not None and self.global_step >= cfg.max_steps:
+                    stopped = "max_steps"
+                elif cfg.max_minutes is not None and time.monotonic() - start > 60 * cfg.max_minutes:
+                    stopped = "max_minutes"
+                if stopped or (cfg.checkpoint_every_steps and self.global_step % cfg.checkpoint_every_steps == 0):
+                    self.save()
+                if stopped:
+                    break
+            if stopped is None:  # end of epoch: validate, checkpoint, keep the best on validation only
+                self.epoch, self.step_in_epoch = self.epoch + 1, 0
+                self._end_of_epoch()
+        self.logger.close()
+        shutdown(self.dist)
+        return {"epoch": self.epoch, "global_step": self.global_step, "stopped": stopped or "epochs",
+                "best_val_t_rel": None if math.isinf(self.best_t_rel) else self.best_t_rel}
+
+    def _end_of_epoch(self) -> None:
+        from dvlo.checkpoint import save_checkpoint
+
+        val = {}
+        if self.val_seqs and self.epoch % self.cfg.val_every_epochs == 0 and self.dist.is_main:
+            val = self.validate()
+            self.logger.log(self.global_step, {"epoch": self.epoch, **val})
+            score = val["val_t_rel"] if val["val_t_rel"] is not None else val["val_ate"]
+            if score is not None and score < self.best_t_rel:
+                self.best_t_rel = score
+                save_checkpoint(self.run_dir / "best.pt", self.model, meta={**self._meta(), **val})
+        self.save()
