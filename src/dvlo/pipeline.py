@@ -45,11 +45,6 @@ class OdometryRun:
         }
 
 
-def lidar_trajectory_to_cam0(calib: Calib, lidar_poses: np.ndarray) -> np.ndarray:
-    """LiDAR poses in LiDAR frame 0 -> cam0 poses in cam0 frame 0: W_cam = Tr · W_lidar · Tr⁻¹ (evaluation.md)."""
-    return calib.lidar_to_cam(np.asarray(lidar_poses, dtype=np.float64))
-
-
 def make_odometry(method: str, calib: Calib, checkpoint: str | Path | None = None, device: str = "cpu"):
     """A streaming odometry with `.step(scan, image) -> 4x4 LiDAR pose in frame 0`."""
     if method == "kiss-icp":
@@ -82,8 +77,8 @@ def run_sequence(seq: KittiOdometrySequence, odometry, method: str, device: str 
             raise FrameError(seq.scan_paths[i], i, str(e)) from None
         ms[i] = 1000.0 * (time.perf_counter() - t0)
         lidar_poses[i] = pose
-    return OdometryRun(seq.name, method, lidar_trajectory_to_cam0(seq.calib, lidar_poses), ms, device,
-                       torch.get_num_threads())
+    # LiDAR poses in LiDAR frame 0 -> cam0 poses in cam0 frame 0: W_cam = Tr · W_lidar · Tr⁻¹ (evaluation.md).
+    return OdometryRun(seq.name, method, seq.calib.lidar_to_cam(lidar_poses), ms, device, torch.get_num_threads())
 
 
 def write_run(run: OdometryRun, out_dir: str | Path) -> Path:

@@ -50,6 +50,7 @@ def train_cmd(
     max_steps: int = typer.Option(None, "--max-steps", help="Stop (with a checkpoint) after this many steps."),
     max_minutes: float = typer.Option(None, "--max-minutes", help="Stop (with a checkpoint) after this long."),
     checkpoint_every: int = typer.Option(None, "--checkpoint-every", help="Also save every N steps."),
+    log_every: int = typer.Option(10, "--log-every", help="Log (CSV, TensorBoard) every N steps."),
     no_augment: bool = typer.Option(False, "--no-augment", help="Turn off the paper's rigid augmentation."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
 ) -> None:
@@ -70,7 +71,7 @@ def train_cmd(
         cfg = TrainConfig(
             data=str(data), train=parse_sequences(train), val=parse_sequences(val), model=config, epochs=epochs,
             batch_size=batch_size, workers=workers, seed=seed, max_steps=max_steps, max_minutes=max_minutes,
-            checkpoint_every_steps=checkpoint_every, augment=AugmentConfig(enabled=not no_augment),
+            checkpoint_every_steps=checkpoint_every, log_every_steps=log_every, augment=AugmentConfig(enabled=not no_augment),
             optim=OptimConfig(lr=lr, lr_step_epochs=lr_step_epochs),
         )
     if resume:  # a resumed run may get a new time or step budget
@@ -79,4 +80,4 @@ def train_cmd(
     result = trainer.fit()
     if trainer.dist.is_main:
         typer.echo(f"stopped after epoch {result['epoch']}, step {result['global_step']} ({result['stopped']}); "
-                   f"best validation t_rel {result['best_val_t_rel']}; run folder {out}")
+                   f"best {result['best_metric']} {result['best_score']}; run folder {out}")

@@ -123,8 +123,9 @@ def window_candidates(
     S, L = table.shape
     flat = table.clamp_min(0).reshape(1, 1, S * L)  # [1, 1, S·L]
     # gather with an expanded index: several times faster on CPU than index_select along the last dim (profiled).
-    nbr = src_xyz.gather(2, flat.expand(B, 3, S * L)).view(B, 3, S, L)  # [B, 3, S, L]
-    d2 = (nbr - ctr_xyz[:, :, None, :]).square().sum(1)  # [B, S, L]
+    # Selection is discrete, so d² needs no gradient (and the in-place ops below need no autograd history).
+    nbr = src_xyz.detach().gather(2, flat.expand(B, 3, S * L)).view(B, 3, S, L)  # [B, 3, S, L]
+    d2 = nbr.sub_(ctr_xyz.detach()[:, :, None, :]).square_().sum(1)  # [B, S, L]
     ok = src_valid.gather(1, flat[0].expand(B, S * L)).view(B, S, L) & (table >= 0)  # [B, S, L]
     if radius is not None:
         ok = ok & (d2 <= radius * radius)

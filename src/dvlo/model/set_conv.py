@@ -13,25 +13,57 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dvlo.model.neighbors import gather_points, select_random_k, strided_centres, window_candidates, window_table
 
 
-def shared_mlp(in_ch: int, widths: tuple[int, ...]) -> nn.Sequential:
-    """1×1 conv + BN + ReLU per layer (spec §6.5: every MLP, the last before a softmax included)."""
-    layers: list[nn.Module] = []
-    for w in widths:
-        layers += [nn.Conv2d(in_ch, w, 1, bias=False), nn.BatchNorm2d(w), nn.ReLU(inplace=True)]
-        in_ch = w
-    return nn.Sequential(*layers)
+class SharedMLP(nn.Module):
+    """1×1 conv + BN + ReLU per layer (spec §2, §6.5: every MLP, the last before a softmax included).
+
+    Input `[B, C, *spatial]` (grids `[B, C, H, W]` or neighbours `[B, C, K, L]`), output `[B, D, *spatial]`.
+    The parameters are ordinary `nn.Conv2d` / `nn.BatchNorm2d` modules, but the forward runs the 1×1 conv as one
+    matmul over the flattened positions, and in eval folds BN into the weights (W' = γ/σ · W, b' = β − γμ/σ):
+    profiling the streaming step showed `conv2d` 1×1 at ~2.5× the cost of the matmul and BN as a separate pass.
+    """
+
+    def __init__(self, in_ch: int, widths: tuple[int, ...]):
+        super().__init__()
+        chs = (in_ch, *widths)
+        self.convs = nn.ModuleList(nn.Conv2d(a, b, 1, bias=False) for a, b in zip(chs[:-1], chs[1:]))
+        self.norms = nn.ModuleList(nn.BatchNorm2d(b) for b in widths)
+        self.out_ch = widths[-1]
+
+    def forward(self, x: Tensor) -> Tensor:
+        B, C, *spatial = x.shape
+        h = x.reshape(B, C, -1)  # [B, C, N]
+        for conv, bn in zip(self.convs, self.norms):
+            w = conv.weight.flatten(1)  # [D, C]
+            if self.training:
+                h = torch.matmul(w, h)  # [B, D, N]
+                h = F.batch_norm(h, bn.running_mean, bn.running_var, bn.weight, bn.bias, True, bn.momentum, bn.eps)
+            else:
+                scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)  # [D]
+                h = torch.matmul(w * scale[:, None], h)  # [B, D, N]
+                h += (bn.bias - bn.running_mean * scale)[:, None]
+            h = h.relu_()
+        return h.view(B, self.out_ch, *spatial)
+
+
+def shared_mlp(in_ch: int, widths: tuple[int, ...]) -> SharedMLP:
+    return SharedMLP(in_ch, widths)
 
 
 def masked_max(x: Tensor, ok: Tensor) -> Tensor:
-    """Max over the K axis of `[B, C, K, L]`, ignoring slots with ok `[B, K, L]` False; 0 where none is ok."""
-    neg = torch.finfo(x.dtype).min
-    out = x.masked_fill(~ok[:, None], neg).amax(2)  # [B, C, L]
-    return out * ok.any(1, keepdim=True).to(x.dtype)  # [B, C, L]: zero feature for an empty neighbourhood
+    """Max over the K axis of `[B, C, K, L]` ignoring slots with ok `[B, K, L]` False; 0 where none is ok.
+
+    The inputs come out of a ReLU (≥ 0), so zeroing the excluded slots excludes them from the max exactly, and an
+    empty neighbourhood gives 0 by itself.
+    """
+    m = ok[:, None].to(x.dtype)
+    x = x * m if torch.is_grad_enabled() else x.mul_(m)  # in place only where autograd does not need x
+    return x.amax(2)  # [B, C, L]
 
 
 @dataclass
@@ -107,4 +139,4 @@ class PointPyramid(nn.Module):
         return tuple(level.out_ch for level in self.levels)
 
 
-__all__ = ["PointLevel", "PointPyramid", "SetConv", "masked_max", "shared_mlp"]
+__all__ = ["PointLevel", "PointPyramid", "SetConv", "SharedMLP", "masked_max", "shared_mlp"]

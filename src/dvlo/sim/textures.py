@@ -22,11 +22,18 @@ from dvlo.sim.config import HIGHWAY, SUBURBAN, TUNNEL, URBAN
 from dvlo.sim.mesh import Material as M
 
 TILE = 256
-SKY_ZENITH = np.array([0.25, 0.45, 0.80])
-SKY_HORIZON = np.array([0.72, 0.78, 0.84])
-SUN_COLOR = np.array([1.05, 1.0, 0.92])
-AMBIENT = np.array([0.40, 0.43, 0.48])
-LAMP_COLOR = np.array([1.0, 0.86, 0.62])
+
+
+def _c(v) -> np.ndarray:
+    """A constant colour / vector in float32, so texture arithmetic stays float32 (half the memory traffic)."""
+    return np.asarray(v, dtype=np.float32)
+
+
+SKY_ZENITH = _c([0.25, 0.45, 0.80])
+SKY_HORIZON = _c([0.72, 0.78, 0.84])
+SUN_COLOR = _c([1.05, 1.0, 0.92])
+AMBIENT = _c([0.40, 0.43, 0.48])
+LAMP_COLOR = _c([1.0, 0.86, 0.62])
 
 # Near-infrared albedo scale per material: the LiDAR's reflectance (vegetation is bright in NIR, glass and
 # tyres dark, paint and signs retro-reflective).
@@ -64,7 +71,7 @@ def hash01(*ints: np.ndarray) -> np.ndarray:
     for i in ints:
         h = (h ^ np.asarray(i).astype(np.int64).astype(np.uint64)) * np.uint64(1099511628211)
         h ^= h >> np.uint64(29)
-    return ((h * np.uint64(2654435761)) >> np.uint64(40)).astype(np.float64) / float(1 << 24)
+    return ((h * np.uint64(2654435761)) >> np.uint64(40)).astype(np.float32) / np.float32(1 << 24)
 
 
 def _lod(size: float | np.ndarray, footprint: np.ndarray) -> np.ndarray:
@@ -94,10 +101,11 @@ def surface_coords(p: np.ndarray, n: np.ndarray, base_z: np.ndarray) -> tuple[np
 def albedo(world, p, n, mat, obj, footprint) -> np.ndarray:
     """Linear RGB albedo [N, 3] of hits at p [N, 3] with facing normals n [N, 3], material [N], object [N]."""
     N = len(p)
-    out = np.zeros((N, 3))
-    col = world.obj_color[obj]
-    par = world.obj_param[obj]
-    a, b = surface_coords(p, n, world.obj_base[obj])
+    p, n, footprint = p.astype(np.float32), n.astype(np.float32), footprint.astype(np.float32)
+    out = np.zeros((N, 3), np.float32)
+    col = world.obj_color[obj].astype(np.float32)
+    par = world.obj_param[obj].astype(np.float32)
+    a, b = surface_coords(p, n, world.obj_base[obj].astype(np.float32))
     for m in np.unique(mat):
         i = np.flatnonzero(mat == m)
         fn = _SHADERS.get(int(m), _plain)
@@ -117,8 +125,8 @@ def _facade(world, p, n, a, b, col, par, obj, fp, brick: bool):
         mortar = (_fract(b / 0.075) < 0.14) | (_fract(x) < 0.045)
         var = 0.82 + 0.36 * hash01(row, cell, obj)
         wall = col * var[:, None]
-        wall = _mix(wall, np.array([0.62, 0.6, 0.56]), mortar * 1.0)
-        mean = col * 0.85 + 0.15 * np.array([0.62, 0.6, 0.56])
+        wall = _mix(wall, _c([0.62, 0.6, 0.56]), mortar * 1.0)
+        mean = col * 0.85 + 0.15 * _c([0.62, 0.6, 0.56])
         wall = _mix(mean[None] if mean.ndim == 1 else mean, wall, _lod(0.075, fp))
         wall = wall * (0.9 + 0.2 * noise(a, b, 0.8))[:, None]
     else:
@@ -138,12 +146,12 @@ def _facade(world, p, n, a, b, col, par, obj, fp, brick: bool):
     window = (floor >= 0) & in_x & in_y & ~((floor == 0) & door)
     frame = (floor >= 0) & ((frame_x & (in_y | frame_y)) | (frame_y & in_x)) & ~window
     lit = hash01(bay_i, floor, obj)
-    glass = np.array([0.07, 0.09, 0.12]) + (0.12 + 0.25 * fb)[:, None] * np.array([0.55, 0.65, 0.8])
-    glass = glass * (0.6 + 0.8 * lit)[:, None] + (lit > 0.9)[:, None] * np.array([0.35, 0.3, 0.15])
-    frame_col = np.where((par[:, 3] < 0.5)[:, None], np.array([0.85, 0.85, 0.82]), np.array([0.25, 0.2, 0.16]))
+    glass = _c([0.07, 0.09, 0.12]) + (0.12 + 0.25 * fb)[:, None] * _c([0.55, 0.65, 0.8])
+    glass = glass * (0.6 + 0.8 * lit)[:, None] + (lit > 0.9)[:, None] * _c([0.35, 0.3, 0.15])
+    frame_col = np.where((par[:, 3] < 0.5)[:, None], _c([0.85, 0.85, 0.82]), _c([0.25, 0.2, 0.16]))
     wall = np.where(frame[:, None], frame_col, wall)
     wall = np.where(window[:, None], glass, wall)
-    wall = np.where(door[:, None], np.array([0.28, 0.18, 0.1]) * (0.8 + 0.4 * hash01(bay_i, obj))[:, None], wall)
+    wall = np.where(door[:, None], _c([0.28, 0.18, 0.1]) * (0.8 + 0.4 * hash01(bay_i, obj))[:, None], wall)
     return wall
 
 
@@ -187,13 +195,13 @@ def _terrain(world, p, n, a, b, col, par, obj, fp):
     x, y = p[:, 0], p[:, 1]
     grain = 0.5 + (noise(x, y, 0.03) - 0.5) * _lod(0.06, fp) * 2.0
     patch = noise(x + 37, y - 11, 1.5)
-    asphalt = (0.17 + 0.09 * grain + 0.08 * patch)[:, None] * np.array([1.0, 1.0, 1.02])
-    asphalt = _mix(asphalt, np.array([0.78, 0.78, 0.74]) * (0.85 + 0.15 * grain)[:, None], paint * 1.0)
+    asphalt = (0.17 + 0.09 * grain + 0.08 * patch)[:, None] * _c([1.0, 1.0, 1.02])
+    asphalt = _mix(asphalt, _c([0.78, 0.78, 0.74]) * (0.85 + 0.15 * grain)[:, None], paint * 1.0)
     g1, g2 = noise(x, y, 0.08) * _lod(0.16, fp) + 0.5 * (1 - _lod(0.16, fp)), noise(x - 5, y + 9, 2.0)
-    grass = np.array([0.17, 0.28, 0.08]) * (0.6 + 0.8 * g1)[:, None] * (0.7 + 0.6 * g2)[:, None]
-    dirt = np.array([0.38, 0.32, 0.24]) * (0.75 + 0.5 * g1)[:, None]
+    grass = _c([0.17, 0.28, 0.08]) * (0.6 + 0.8 * g1)[:, None] * (0.7 + 0.6 * g2)[:, None]
+    dirt = _c([0.38, 0.32, 0.24]) * (0.75 + 0.5 * g1)[:, None]
     grass = _mix(grass, dirt, np.clip((g2 - 0.62) * 6, 0, 1))
-    paving = np.array([0.5, 0.48, 0.45]) * (0.8 + 0.4 * noise(x, y, 0.2))[:, None]
+    paving = _c([0.5, 0.48, 0.45]) * (0.8 + 0.4 * noise(x, y, 0.2))[:, None]
     off = np.where((kind == URBAN)[:, None], paving, grass)
     return np.where(on_road[:, None], asphalt, off)
 
@@ -202,15 +210,15 @@ def _sidewalk(world, p, n, a, b, col, par, obj, fp):
     x, y = p[:, 0], p[:, 1]
     seam = ((_fract(x / 0.6) < 0.04) | (_fract(y / 0.6) < 0.04)) * _lod(0.6, fp)
     base = (0.52 + 0.12 * noise(x, y, 0.1) * _lod(0.1, fp) + 0.08 * noise(x, y, 1.0))
-    return (base * (1 - 0.35 * seam))[:, None] * np.array([1.0, 0.98, 0.94])
+    return (base * (1 - 0.35 * seam))[:, None] * _c([1.0, 0.98, 0.94])
 
 
 def _curb(world, p, n, a, b, col, par, obj, fp):
-    return (0.6 + 0.1 * noise(a, b, 0.1))[:, None] * np.array([1.0, 1.0, 0.97])
+    return (0.6 + 0.1 * noise(a, b, 0.1))[:, None] * _c([1.0, 1.0, 0.97])
 
 
 def _roof(world, p, n, a, b, col, par, obj, fp):
-    tint = np.where((par[:, 0] < 0.4)[:, None], np.array([0.42, 0.2, 0.15]), np.array([0.28, 0.28, 0.29]))
+    tint = np.where((par[:, 0] < 0.4)[:, None], _c([0.42, 0.2, 0.15]), _c([0.28, 0.28, 0.29]))
     return tint * (0.8 + 0.4 * noise(a, b, 0.25))[:, None]
 
 
@@ -243,12 +251,12 @@ def _concrete(world, p, n, a, b, col, par, obj, fp):
 
 def _tunnel_wall(world, p, n, a, b, col, par, obj, fp):
     tile = ((_fract(a / 0.25) < 0.06) | (_fract(b / 0.25) < 0.06)) * _lod(0.25, fp)
-    base = np.array([0.78, 0.76, 0.68]) * (0.9 + 0.15 * noise(a, b, 0.15))[:, None] * (1 - 0.3 * tile)[:, None]
+    base = _c([0.78, 0.76, 0.68]) * (0.9 + 0.15 * noise(a, b, 0.15))[:, None] * (1 - 0.3 * tile)[:, None]
     grime = np.clip(1.0 - b / 2.2, 0, 1) * noise(a * 0.5, b * 2, 0.6)
     base = base * (1 - 0.6 * grime)[:, None]
     band = (b > 0.2) & (b < 0.6)  # a painted band along the wall, interrupted by black/yellow hazard marks
     hazard = _fract((a + b) / 0.6) < 0.5
-    base = np.where(band[:, None], np.where(hazard[:, None], np.array([0.8, 0.65, 0.05]), 0.05), base)
+    base = np.where(band[:, None], np.where(hazard[:, None], _c([0.8, 0.65, 0.05]), 0.05), base)
     # Ads every ~30 m and green emergency signs every ~60 m.
     cell = np.floor(a / 30.0)
     fa = _fract(a / 30.0) * 30.0
@@ -257,13 +265,13 @@ def _tunnel_wall(world, p, n, a, b, col, par, obj, fp):
     motif = (_fract(fa * (0.5 + hash01(cell, 8)) + np.sin(b * 3.0 * (1 + hash01(cell, 9)))) < 0.5)[:, None]
     base = np.where(ad[:, None], np.where(motif, hue, hue[:, [2, 0, 1]] * 0.6), base)
     sign = (np.abs(_fract(a / 60.0) * 60 - 20.0) < 0.5) & (b > 2.2) & (b < 2.8)
-    return np.where(sign[:, None], np.array([0.05, 0.5, 0.15]), base)
+    return np.where(sign[:, None], _c([0.05, 0.5, 0.15]), base)
 
 
 def _tunnel_ceiling(world, p, n, a, b, col, par, obj, fp):
     _, s, d = world.road.local(p[:, :2])
     lamp = (np.abs(_fract(s / 8.0) - 0.5) < 0.12) & (np.abs(np.abs(d) - 2.5) < 0.3)
-    base = np.array([0.3, 0.3, 0.31]) * (0.8 + 0.4 * noise(p[:, 0], p[:, 1], 0.5))[:, None]
+    base = _c([0.3, 0.3, 0.31]) * (0.8 + 0.4 * noise(p[:, 0], p[:, 1], 0.5))[:, None]
     return np.where(lamp[:, None], 1.0, base)
 
 
@@ -279,15 +287,14 @@ def _hedge(*args):
 
 
 def _bark(world, p, n, a, b, col, par, obj, fp):
-    return np.array([0.3, 0.22, 0.15]) * (0.7 + 0.6 * noise(a * 6.0, p[:, 2] * 0.5, 0.4))[:, None]
+    return _c([0.3, 0.22, 0.15]) * (0.7 + 0.6 * noise(a * 6.0, p[:, 2] * 0.5, 0.4))[:, None]
 
 
 def _sign(world, p, n, a, b, col, par, obj, fp):
     border = (b < 0.07) | (b > 0.68)
     bar = (b > 0.3) & (b < 0.45)
     face = np.where(border[:, None] | bar[:, None], 0.9, col)
-    back = np.abs(n[:, 2]) > 2  # both sides painted: plates are thin boxes
-    return np.where(back[:, None], 0.5, face)
+    return face
 
 
 def _car_paint(world, p, n, a, b, col, par, obj, fp):
@@ -295,11 +302,11 @@ def _car_paint(world, p, n, a, b, col, par, obj, fp):
 
 
 def _car_glass(world, p, n, a, b, col, par, obj, fp):
-    return np.array([0.05, 0.06, 0.08]) + 0.15 * noise(a, b, 0.4)[:, None] * np.array([0.6, 0.7, 0.8])
+    return _c([0.05, 0.06, 0.08]) + 0.15 * noise(a, b, 0.4)[:, None] * _c([0.6, 0.7, 0.8])
 
 
 def _tire(world, p, n, a, b, col, par, obj, fp):
-    return np.full((len(p), 3), 0.04)
+    return np.full((len(p), 3), 0.04, np.float32)
 
 
 def _fence(world, p, n, a, b, col, par, obj, fp):
@@ -308,7 +315,7 @@ def _fence(world, p, n, a, b, col, par, obj, fp):
 
 
 def _metal(world, p, n, a, b, col, par, obj, fp):
-    return (0.45 + 0.1 * noise(a, b, 0.2))[:, None] * np.array([1.0, 1.0, 1.03])
+    return (0.45 + 0.1 * noise(a, b, 0.2))[:, None] * _c([1.0, 1.0, 1.03])
 
 
 _SHADERS = {
@@ -329,11 +336,13 @@ def indoor(world, p: np.ndarray, mat: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 def shade(world, albedo_rgb, p, n, mat) -> np.ndarray:
     """Radiance [N, 3]: albedo times (ambient + sun Lambert) outdoors, times periodic lamp light in tunnels."""
-    sun = np.clip(n @ world.sun, 0.0, None)
-    outdoor = AMBIENT[None] * (0.8 + 0.2 * n[:, 2:3]) + SUN_COLOR[None] * sun[:, None]
-    inside, s = indoor(world, p, mat)
-    lamp = 0.35 + 0.65 * np.cos(np.pi * _fract(s / 8.0) - np.pi / 2) ** 2  # brightest under each lamp
-    light = np.where(inside[:, None], LAMP_COLOR[None] * (0.25 + 0.75 * lamp)[:, None], outdoor)
+    n = n.astype(np.float32)
+    sun = np.clip(n @ world.sun.astype(np.float32), 0.0, None)
+    light = AMBIENT[None] * (0.8 + 0.2 * n[:, 2:3]) + SUN_COLOR[None] * sun[:, None]
+    if world.has_tunnel:
+        inside, s = indoor(world, p, mat)
+        lamp = (0.35 + 0.65 * np.cos(np.pi * _fract(s / 8.0) - np.pi / 2) ** 2).astype(np.float32)  # peak under lamps
+        light = np.where(inside[:, None], LAMP_COLOR[None] * (0.25 + 0.75 * lamp)[:, None], light)
     lamp_face = (mat == M.TUNNEL_CEILING) & (albedo_rgb.min(1) > 0.99)
     return np.where(lamp_face[:, None], 2.0, albedo_rgb * light)
 
@@ -346,12 +355,12 @@ def sky(world, dirs: np.ndarray) -> np.ndarray:
     up = np.maximum(el, 0.03)
     cu, cv = dirs[:, 0] / up * 200.0, dirs[:, 1] / up * 200.0
     cloud = np.clip((noise(cu, cv, 12.0) * 0.6 + noise(cu + 500, cv, 45.0) * 0.6 - 0.55) * 3.0, 0, 1)
-    col = _mix(col, np.array([0.93, 0.93, 0.95]), cloud * np.clip(el * 8, 0, 1))
+    col = _mix(col, _c([0.93, 0.93, 0.95]), cloud * np.clip(el * 8, 0, 1))
     glow = np.clip(dirs @ world.sun, 0, 1) ** 64
-    return col + glow[:, None] * np.array([0.5, 0.45, 0.3])
+    return col + glow[:, None] * _c([0.5, 0.45, 0.3])
 
 
 def nir_albedo(rgb: np.ndarray, mat: np.ndarray) -> np.ndarray:
     """LiDAR (905 nm) albedo [N] from the visible albedo and the material."""
-    lum = rgb @ np.array([0.3, 0.5, 0.2])
+    lum = rgb @ _c([0.3, 0.5, 0.2])
     return np.clip(lum * NIR_SCALE[mat], 0.0, 1.0)

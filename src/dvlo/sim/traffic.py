@@ -28,7 +28,7 @@ def car_template() -> Mesh:
         (0.0, 0.32, CAR_LENGTH, CAR_WIDTH, 0.78, Material.CAR_PAINT, Material.CAR_PAINT),
         (-0.25, 1.10, 2.3, 1.62, 0.52, Material.CAR_GLASS, Material.CAR_PAINT),
     ] + [(x, 0.0, 0.66, 0.24, 0.66, Material.TIRE, Material.TIRE) for x in (1.35, -1.35) for _ in (0, 1)]
-    wheel_y = [0.0, 0.0, 0.78, -0.78, 0.78, -0.78]
+    wheel_y = [0.0, 0.0, 0.8, -0.8, 0.8, -0.8]  # wheels stand 2 cm proud of the body (no coplanar faces)
     vs, fs, ms = [], [], []
     for k, ((x, zb, L, W, H, side, top), y) in enumerate(zip(parts, wheel_y)):
         vs.append(BOX_V * np.array([L, W, H]) + np.array([x, y, zb]))

@@ -30,6 +30,7 @@ from dvlo.sim.config import HIGHWAY, PRESET_MIX, SUBURBAN, TUNNEL, URBAN, SimCon
 DS = 1.0  # m, arc-length step of the centreline samples
 BEHIND_M = 80.0  # m of road laid behind the start (the LiDAR sees all around)
 AHEAD_M = 200.0  # m of road laid beyond the last frame
+GRID_MARGIN_M = 80.0  # m around the road covered by the nearest-sample raster
 
 # Lanes each way and the road's outer parts per scene type (m): (lanes, parking/shoulder, sidewalk).
 CROSS_SECTION = {URBAN: (1, 2.3, 3.5), SUBURBAN: (1, 2.0, 2.0), HIGHWAY: (3, 3.0, 0.0), TUNNEL: (1, 1.5, 1.0)}
@@ -85,9 +86,30 @@ class Road:
         xy = np.stack([x, y], axis=-1) + np.asarray(d)[..., None] * np.stack([-np.sin(h), np.cos(h)], axis=-1)
         return xy, np.interp(s, self.s, self.z), h
 
-    def local(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Road coordinates of points: (sample index [K], arc length s [K], signed lateral offset d [K])."""
-        _, k = self.tree.query(xy)
+    @cached_property
+    def _grid(self) -> tuple[np.ndarray, float, np.ndarray]:
+        """Nearest centreline sample on a 1 m raster around the road: (origin [2], cell, index [NX, NY])."""
+        cell = 1.0
+        lo = self.xy.min(0) - GRID_MARGIN_M
+        n = np.ceil((self.xy.max(0) + GRID_MARGIN_M - lo) / cell).astype(int) + 1
+        gx, gy = np.meshgrid(lo[0] + cell * np.arange(n[0]), lo[1] + cell * np.arange(n[1]), indexing="ij")
+        _, k = self.tree.query(np.stack([gx.ravel(), gy.ravel()], 1))
+        return lo, cell, k.reshape(gx.shape).astype(np.int32)
+
+    def nearest(self, xy: np.ndarray) -> np.ndarray:
+        """Index of the nearest centreline sample [K] (raster lookup: exact to ~1 m, fast for per-pixel use)."""
+        lo, cell, grid = self._grid
+        ij = np.floor((xy - lo) / cell + 0.5).astype(np.int64)
+        i = np.clip(ij[:, 0], 0, grid.shape[0] - 1)
+        j = np.clip(ij[:, 1], 0, grid.shape[1] - 1)
+        return grid[i, j].astype(np.int64)
+
+    def local(self, xy: np.ndarray, exact: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Road coordinates of points: (sample index [K], arc length s [K], signed lateral offset d [K]).
+
+        exact=False uses the raster (points within GRID_MARGIN_M of the road); exact=True the k-d tree.
+        """
+        k = self.tree.query(xy)[1] if exact else self.nearest(xy)
         rel = xy - self.xy[k]
         s = self.s[k] + (rel * self.tangent[k]).sum(-1)
         d = (rel * self.normal[k]).sum(-1)

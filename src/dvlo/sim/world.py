@@ -57,6 +57,10 @@ class World:
     def road(self):
         return self.traj.road
 
+    @property
+    def has_tunnel(self) -> bool:
+        return bool((self.road.kind == TUNNEL).any())
+
     def dynamic_mesh(self, t: float) -> tuple[Mesh, np.ndarray, np.ndarray]:
         """The moving cars at time t, in the world: (mesh, car index per face [F], their poses [K, 4, 4])."""
         poses, present = self.traffic.poses(self.road, t)
@@ -98,6 +102,7 @@ class _Objects:
 def build_world(cfg: SimConfig, traj: Trajectory, seed_seq: np.random.SeedSequence) -> World:
     rng = np.random.default_rng(seed_seq)
     road = traj.road
+    road._grid  # build the nearest-sample raster once here, before worker processes fork
     objs = _Objects(rng)
     mb = MeshBuilder()
     _terrain(mb, road, cfg)
@@ -155,7 +160,7 @@ def _ground_height(road, xy: np.ndarray) -> np.ndarray:
     dist, k = road.tree.query(xy, k=6)  # [K, 6]
     wgt = 1.0 / (dist + 0.5) ** 2
     z = (road.z[k] * wgt).sum(1) / wgt.sum(1)
-    kk, _, d = road.local(xy)
+    kk, _, d = road.local(xy, exact=True)
     off = np.abs(d) - road.half_width[kk] - road.sidewalk[kk]
     kind = road.kind[kk]
     # Rolling hills away from the road outside towns: three fixed sinusoids (smooth, no extra noise state).

@@ -91,7 +91,8 @@ class Trainer:
             self.ddp = torch.nn.parallel.DistributedDataParallel(
                 self.model, device_ids=[self.dist.local_rank] if self.device.type == "cuda" else None)
         self.epoch, self.step_in_epoch, self.global_step = 0, 0, 0
-        self.best_t_rel = math.inf
+        # Model selection score on the validation sequences: mean t_rel, or ATE where they are all under 100 m.
+        self.best_score, self.best_metric = math.inf, None
         self.logger = RunLogger(self.run_dir, fields=LOG_FIELDS, enabled=self.dist.is_main)
         if resume:
             self._load(self.run_dir / "state.pt")
@@ -109,7 +110,8 @@ class Trainer:
             "epoch": self.epoch,
             "step_in_epoch": self.step_in_epoch,
             "global_step": self.global_step,
-            "best_t_rel": self.best_t_rel,
+            "best_score": self.best_score,
+            "best_metric": self.best_metric or "",
             "rng": rng_state(),
         }
 
@@ -121,7 +123,8 @@ class Trainer:
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.epoch, self.step_in_epoch = state["epoch"], state["step_in_epoch"]
-        self.global_step, self.best_t_rel = state["global_step"], state["best_t_rel"]
+        self.global_step, self.best_score = state["global_step"], state["best_score"]
+        self.best_metric = state["best_metric"] or None
         set_rng_state(state["rng"])
 
     def save(self) -> None:
@@ -129,7 +132,7 @@ class Trainer:
 
         if self.dist.is_main:
             save_state(self.run_dir / "state.pt", self._state())
-            save_checkpoint(self.run_dir / "last.pt", self.model, meta=self._meta())
+            save_checkpoint(self.run_dir / "last.pt", self.model, extra=self._meta())
         barrier(self.dist)
 
     def _meta(self) -> dict:
@@ -154,7 +157,7 @@ class Trainer:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.optim.grad_clip)
         self.optimizer.step()
         parts["loss"] = parts.pop("total")
-        parts["k_x"], parts["k_q"] = float(self.model.loss.k_x), float(self.model.loss.k_q)
+        parts["k_x"], parts["k_q"] = self.model.loss.k_x.item(), self.model.loss.k_q.item()
         return parts
 
     # ---- validation: whole sequences through the streaming odometry, as a user runs them ---------------------
@@ -218,7 +221,7 @@ class Trainer:
         self.logger.close()
         shutdown(self.dist)
         return {"epoch": self.epoch, "global_step": self.global_step, "stopped": stopped or "epochs",
-                "best_val_t_rel": None if math.isinf(self.best_t_rel) else self.best_t_rel}
+                "best_metric": self.best_metric, "best_score": None if math.isinf(self.best_score) else self.best_score}
 
     def _end_of_epoch(self) -> None:
         from dvlo.checkpoint import save_checkpoint
@@ -227,8 +230,11 @@ class Trainer:
         if self.val_seqs and self.epoch % self.cfg.val_every_epochs == 0 and self.dist.is_main:
             val = self.validate()
             self.logger.log(self.global_step, {"epoch": self.epoch, **val})
-            score = val["val_t_rel"] if val["val_t_rel"] is not None else val["val_ate"]
-            if score is not None and score < self.best_t_rel:
-                self.best_t_rel = score
-                save_checkpoint(self.run_dir / "best.pt", self.model, meta={**self._meta(), **val})
+            metric = "val_t_rel" if val["val_t_rel"] is not None else "val_ate"
+            if self.best_metric not in (None, metric):  # never compare a t_rel with an ATE
+                metric = self.best_metric
+            score = val[metric]
+            if score is not None and score < self.best_score:
+                self.best_score, self.best_metric = score, metric
+                save_checkpoint(self.run_dir / "best.pt", self.model, extra={**self._meta(), **val})
         self.save()

@@ -1,0 +1,99 @@
+"""Training: exact resume, DDP on two CPU processes, and the run folder (spec architecture.md §7)."""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from conftest import RAW_DATE, RAW_DRIVE, REPO, assert_clean_error
+
+
+@pytest.fixture(scope="module")
+def raw_root(tmp_path_factory, shared_data):
+    """Real KITTI frames in the odometry layout: 00 = frames 0-4, 01 = frames 1-4 (validation)."""
+    from dvlo.cli import main
+
+    root = tmp_path_factory.mktemp("rawk")
+    for seq, frames in (("00", "0:5"), ("01", "1:5")):
+        with pytest.raises(SystemExit) as e:
+            main(["convert-raw", str(RAW_DATE), RAW_DRIVE, str(root), "--sequence", seq, "--frames", frames])
+        assert e.value.code == 0
+    return root
+
+
+def _losses(run_dir):
+    with open(run_dir / "log.csv") as f:
+        return {int(r["step"]): float(r["loss"]) for r in csv.DictReader(f) if r["loss"]}
+
+
+def _train(run_cli, root, out, *extra):
+    r = run_cli("train", "--data", root, "--train", "00", "--val", "01", "--config", "small", "--out", out,
+                "--batch-size", "2", "--workers", "0", "--log-every", "1", "--epochs", "2", *extra)
+    assert r.code == 0, r.err
+    return r
+
+
+def test_resume_continues_exactly(raw_root, tmp_path, run_cli):
+    torch.set_num_threads(1)  # reductions in one fixed order: the comparison below is exact
+    _train(run_cli, raw_root, tmp_path / "a")
+    # 5 pairs, batch 2 -> 2 steps per epoch; stop inside epoch 1 after step 3, then resume.
+    _train(run_cli, raw_root, tmp_path / "b", "--max-steps", "3")
+    _train(run_cli, raw_root, tmp_path / "b", "--resume")
+    a, b = _losses(tmp_path / "a"), _losses(tmp_path / "b")
+    assert sorted(a) == sorted(b) == [1, 2, 3, 4]
+    assert b[4] == a[4] and b[3] == a[3], (a, b)
+    assert len(set(a.values())) == 4  # the losses do change from step to step
+    for name in ("config.json", "state.pt", "last.pt", "best.pt", "log.csv"):
+        assert (tmp_path / "b" / name).is_file()
+    assert list((tmp_path / "b" / "tb").iterdir())
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
+
+
+def test_ddp_two_cpu_processes_hold_identical_weights(raw_root, tmp_path):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29533",
+           str(REPO / "tests" / "ddp_worker.py"), str(raw_root), str(tmp_path)]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    from dvlo.model import DVLO
+    from dvlo.model.config import DVLOConfig
+
+    w0 = torch.load(tmp_path / "rank0.pt", weights_only=True)
+    w1 = torch.load(tmp_path / "rank1.pt", weights_only=True)
+    torch.manual_seed(0)
+    model = DVLO(DVLOConfig.small())
+    # Parameters are all-reduced every step, so they must agree bit for bit. BatchNorm running statistics are
+    # buffers: DDP broadcasts rank 0's at the start of each forward, so after the last step each rank holds the
+    # statistics of its own last batch (rank 0's are the ones saved).
+    names = [n for n, _ in model.named_parameters()]
+    assert len(names) > 50
+    changed = 0
+    for k in names:
+        torch.testing.assert_close(w0[k], w1[k], rtol=0, atol=0, msg=k)
+        changed += not torch.equal(w0[k], model.state_dict()[k])
+    assert changed > 0.9 * len(names)  # the steps really updated (nearly) every parameter
+
+
+def test_bad_train_inputs(raw_root, tmp_path, run_cli):
+    assert_clean_error(run_cli("train", "--data", raw_root, "--train", "00", "--val", "00", "--config", "small",
+                               "--out", tmp_path / "x"), "both --train and --val")
+    assert_clean_error(run_cli("train", "--data", raw_root, "--train", "00", "--val", "01", "--config",
+                               tmp_path / "nope.json", "--out", tmp_path / "x"), "nope.json", "no such config")
+    assert_clean_error(run_cli("train", "--data", raw_root, "--train", "00", "--out", tmp_path / "y", "--resume"),
+                       "config.json", "nothing to resume")
+    assert not (tmp_path / "x").exists()
+
+
+def test_learning_rate_schedule():
+    from dvlo.train.config import TrainConfig
+    from dvlo.train.trainer import lr_at_epoch
+
+    cfg = TrainConfig(data=".")
+    assert lr_at_epoch(cfg, 0) == 1e-3 and lr_at_epoch(cfg, 12) == 1e-3
+    assert lr_at_epoch(cfg, 13) == pytest.approx(7e-4)
+    assert lr_at_epoch(cfg, 300) == 1e-5  # 1e-3 · 0.7^23 < 1e-5: the floor
