@@ -20,6 +20,7 @@ from dvlo.model.dvlo import DVLO
 
 FORMAT = "dvlo-checkpoint"
 VERSION = 1
+SHIPPED = Path(__file__).resolve().parent / "assets" / "dvlo.pt"  # package data (pyproject: dvlo = ["assets/*"])
 
 
 def save_checkpoint(path: str | Path, model: DVLO, extra: dict[str, Any] | None = None) -> Path:
@@ -92,4 +93,13 @@ def load_checkpoint(
     return model.to(device).eval(), dict(payload.get("extra") or {})
 
 
-__all__ = ["FORMAT", "VERSION", "load_checkpoint", "read_checkpoint", "save_checkpoint"]
+def shipped_checkpoint() -> Path:
+    """The checkpoint packaged with dvlo (src/dvlo/assets/dvlo.pt), for runs without --checkpoint."""
+    if not SHIPPED.is_file():
+        raise DvloInputError(SHIPPED, "no checkpoint is shipped with this installation; pass --checkpoint PATH "
+                                      "(train one with `dvlo train`)")
+    return SHIPPED
+
+
+__all__ = ["FORMAT", "SHIPPED", "VERSION", "load_checkpoint", "read_checkpoint", "save_checkpoint",
+           "shipped_checkpoint"]

@@ -53,7 +53,6 @@ class FlowNetConfig(BaseModel):
     detach_2d_into_local_fuser: bool = True  # spec Detach rule: detach only the 2D features entering the fuser
     interp_score_channels: int = 16  # hidden width of the point->image learned-interpolation score net
     sk_reduction: int = 4  # selective-kernel fusion: FC bottleneck = channels / this (min 8)
-    estimator_fusion_channels: int = 32  # the one estimator-feature fusion shared by all levels
 
     # ---- loss (spec Loss and training) -------------------------------------------------------------------------
     loss_weights: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0, 0.5)  # finest -> coarsest, both branches
@@ -102,7 +101,6 @@ class FlowNetConfig(BaseModel):
             cost3d_channels=32,
             est3d_channels=(48, 32),
             weightnet_channels=8,
-            estimator_fusion_channels=16,
         )
         return cls(**{**base, **overrides})
 

@@ -9,6 +9,8 @@ MLP[128, 64]([FC(geo), f1_p, e_nbr]) and output Σ_K w ⊙ e_nbr (64 channels).
 Difference from the public code (noted as the spec asks): the stage-1 window wraps its columns, like every other
 window here (the public kNN kernel did not wrap and capped the distance at 100 m; a 360° sensor has no seam).
 Invalid slots are set to −inf before each softmax; a centre with no valid slot gets a zero embedding.
+The concatenations are ordered [geo, f2_q, f1_p] and [FC(geo), e_nbr, f1_p]: f1_p is the same for all K
+neighbours, so it enters the first layer once per centre (`SharedMLP(context=...)`) instead of being copied K times.
 """
 
 from __future__ import annotations
@@ -61,11 +63,11 @@ class AttentiveCostVolume(nn.Module):
         self.stage2_window, self.stage2_k, self.stage2_radius = stage2_window, stage2_k, stage2_radius
         self.out_ch = mlp[-1]
         geo_ch = attn_mlp[-1]
-        self.h_mlp = shared_mlp(10 + f1_ch + f2_ch, mlp)  # h = MLP[128,64,64]([geo, f1_p, f2_q])
+        self.h_mlp = shared_mlp(10 + f2_ch + f1_ch, mlp)  # h = MLP[128,64,64]([geo, f2_q, f1_p])
         self.geo1 = shared_mlp(10, (geo_ch,))  # FC(geo) -> 64
         self.attn1 = shared_mlp(geo_ch + mlp[-1], attn_mlp)  # MLP[128,64]([FC(geo), h])
         self.geo2 = shared_mlp(10, (geo_ch,))
-        self.attn2 = shared_mlp(geo_ch + f1_ch + mlp[-1], attn_mlp)  # MLP[128,64]([FC(geo), f1_p, e_nbr])
+        self.attn2 = shared_mlp(geo_ch + mlp[-1] + f1_ch, attn_mlp)  # MLP[128,64]([FC(geo), e_nbr, f1_p])
 
     def forward(self, f1: PointLevel, f2: PointLevel) -> Tensor:
         B, C1, H, W = f1.feat.shape
@@ -82,8 +84,7 @@ class AttentiveCostVolume(nn.Module):
         src2 = torch.cat((f2.xyz.reshape(B, 3, L), f2.feat.reshape(B, -1, L)), 1)  # [B, 3+C2, L]
         nbr = gather_points(src2, idx)  # [B, 3+C2, K, L]
         geo = geometry(p1, nbr[:, :3])  # [B, 10, K, L]
-        K = idx.shape[1]
-        h = self.h_mlp(torch.cat((geo, feat1[:, :, None].expand(B, C1, K, L), nbr[:, 3:]), 1))  # [B, 64, K, L]
+        h = self.h_mlp(torch.cat((geo, nbr[:, 3:]), 1), context=feat1)  # [B, 64, K, L] on [geo, f2_q, f1_p]
         w = masked_softmax(self.attn1(torch.cat((self.geo1(geo), h), 1)), ok)  # [B, 64, K, L]
         e = (w * h).sum(2)  # [B, 64, L]
 
@@ -94,9 +95,8 @@ class AttentiveCostVolume(nn.Module):
         ok2 = ok2 & v1[:, None]
         nbr2 = gather_points(torch.cat((p1, e), 1), idx2)  # [B, 3+64, K2, L]
         geo2 = geometry(p1, nbr2[:, :3])
-        K2 = idx2.shape[1]
         e_nbr = nbr2[:, 3:]  # [B, 64, K2, L]
-        logits = self.attn2(torch.cat((self.geo2(geo2), feat1[:, :, None].expand(B, C1, K2, L), e_nbr), 1))
+        logits = self.attn2(torch.cat((self.geo2(geo2), e_nbr), 1), context=feat1)  # on [FC(geo), e_nbr, f1_p]
         out = (masked_softmax(logits, ok2) * e_nbr).sum(2)  # [B, 64, L]
         return out.view(B, self.out_ch, H, W)
 

@@ -67,8 +67,9 @@ class RefineLevel(nn.Module):
     ) -> tuple[Tensor, Tensor, PointLevel, Tensor]:
         warped = warp_level(f1, q, t, self.grid)  # f1 at this level, moved by the current pose, on its grid
         cost = self.cost_volume(warped, f2)  # [B, 64, H, W]
-        up_e = self.up_embedding(coarse, coarse.feat, warped)  # [B, 64, H, W]
-        up_m = self.up_mask(coarse, coarse_mask, warped)  # [B, 64, H, W]
+        nbrs = self.up_embedding.neighbours(coarse, warped)  # one neighbour search for both upconvs
+        up_e = self.up_embedding(coarse, coarse.feat, warped, nbrs)  # [B, 64, H, W]
+        up_m = self.up_mask(coarse, coarse_mask, warped, nbrs)  # [B, 64, H, W]
         embedding = self.embedding_mlp(torch.cat((warped.feat, cost, up_e), 1))  # [B, 64, H, W]
         mask = self.mask_mlp(torch.cat((warped.feat, cost, up_m), 1))  # [B, 64, H, W] (logits)
         dq, dt = self.head(weighted_embedding(embedding, mask, warped.valid))

@@ -46,6 +46,13 @@ def _window_table_cached(
     upsample: bool,
     device: str,
 ) -> Tensor:
+    # Built outside inference mode even when first asked for inside it (the streaming API): a cached inference
+    # tensor could not be saved for backward when the same shapes are later used in training.
+    with torch.inference_mode(False):
+        return _build_table(src_hw, out_hw, window, stride, upsample, device)
+
+
+def _build_table(src_hw, out_hw, window, stride, upsample, device) -> Tensor:
     hs, ws = src_hw
     ho, wo = out_hw
     kh, kw = effective_window(window, ws)
@@ -86,7 +93,8 @@ def window_table(
 @lru_cache(maxsize=256)
 def _slot_keys_cached(slots: int, seed: int, device: str) -> Tensor:
     g = torch.Generator().manual_seed(seed * 1_000_003 + slots)
-    return torch.rand(slots, 1, generator=g).to(device)  # [S, 1], broadcast over output pixels
+    with torch.inference_mode(False):  # cached: must stay usable outside inference mode (see window_table)
+        return torch.rand(slots, 1, generator=g).to(device)  # [S, 1], broadcast over output pixels
 
 
 @dataclass

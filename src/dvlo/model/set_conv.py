@@ -35,18 +35,29 @@ class SharedMLP(nn.Module):
         self.norms = nn.ModuleList(nn.BatchNorm2d(b) for b in widths)
         self.out_ch = widths[-1]
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor, context: Tensor | None = None) -> Tensor:
+        """`x` `[B, C, *spatial]`; optional `context` `[B, Cc, L]`, one vector per centre for inputs `[B, C, K, L]`.
+
+        With a context the first layer sees [x, context broadcast over K], computed as W_x·x + (W_c·context) so the
+        per-centre part is multiplied once per centre instead of once per neighbour, and never copied K times.
+        """
         B, C, *spatial = x.shape
         h = x.reshape(B, C, -1)  # [B, C, N]
-        for conv, bn in zip(self.convs, self.norms):
-            w = conv.weight.flatten(1)  # [D, C]
-            if self.training:
+        for i, (conv, bn) in enumerate(zip(self.convs, self.norms)):
+            w = conv.weight.flatten(1)  # [D, C(+Cc)]
+            if not self.training:  # fold BN: W' = γ/σ · W
+                scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)  # [D]
+                w = w * scale[:, None]
+            if i == 0 and context is not None:
+                h = torch.matmul(w[:, :C], h)  # [B, D, K·L]
+                per_centre = torch.matmul(w[:, C:], context)  # [B, D, L]
+                h = (h.view(B, -1, *spatial) + per_centre[:, :, None]).reshape(B, -1, h.shape[-1])  # [B, D, K·L]
+            else:
                 h = torch.matmul(w, h)  # [B, D, N]
+            if self.training:
                 h = F.batch_norm(h, bn.running_mean, bn.running_var, bn.weight, bn.bias, True, bn.momentum, bn.eps)
             else:
-                scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)  # [D]
-                h = torch.matmul(w * scale[:, None], h)  # [B, D, N]
-                h += (bn.bias - bn.running_mean * scale)[:, None]
+                h += (bn.bias - bn.running_mean * scale)[:, None]  # b' = β − γμ/σ
             h = h.relu_()
         return h.view(B, self.out_ch, *spatial)
 

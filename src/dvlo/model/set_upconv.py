@@ -35,19 +35,36 @@ class SetUpConv(nn.Module):
         self.mlp2 = shared_mlp(mlp[-1] + fine_ch, mlp2)  # on [pooled, dense f1 feature]
         self.out_ch = mlp2[-1]
 
-    def forward(self, coarse: PointLevel, coarse_feat: Tensor, fine: PointLevel) -> Tensor:
+    def neighbours(self, coarse: PointLevel, fine: PointLevel) -> tuple[Tensor, Tensor]:
+        """K coarse neighbours of every fine pixel: (flat coarse index `[B, K, L]`, ok `[B, K, L]`).
+
+        Depends only on the two grids, so the embedding and mask upconvs of one level share it (one search).
+        """
+        B, _, Hc, Wc = coarse.xyz.shape
+        Hf, Wf = fine.xyz.shape[-2:]
+        ctr = fine.xyz.reshape(B, 3, Hf * Wf)  # [B, 3, L]
+        table = window_table((Hc, Wc), (Hf, Wf), self.window, self.stride, upsample=True, device=ctr.device)
+        win = window_candidates(coarse.xyz.reshape(B, 3, Hc * Wc), coarse.valid.reshape(B, Hc * Wc), ctr, table,
+                                self.radius)
+        idx, ok = select_random_k(win, self.k, self.training, self.seed)  # [B, K, L]
+        return idx, ok & fine.valid.reshape(B, 1, Hf * Wf)
+
+    def forward(
+        self,
+        coarse: PointLevel,
+        coarse_feat: Tensor,
+        fine: PointLevel,
+        nbrs: tuple[Tensor, Tensor] | None = None,
+    ) -> Tensor:
         B, C, Hc, Wc = coarse_feat.shape
         Hf, Wf = fine.xyz.shape[-2:]
         L = Hf * Wf
+        idx, ok = self.neighbours(coarse, fine) if nbrs is None else nbrs  # [B, K, L] each
         ctr = fine.xyz.reshape(B, 3, L)  # [B, 3, L]
-        table = window_table((Hc, Wc), (Hf, Wf), self.window, self.stride, upsample=True, device=ctr.device)
-        src_xyz = coarse.xyz.reshape(B, 3, Hc * Wc)
-        win = window_candidates(src_xyz, coarse.valid.reshape(B, Hc * Wc), ctr, table, self.radius)
-        idx, ok = select_random_k(win, self.k, self.training, self.seed)  # [B, K, L]
-        ok = ok & fine.valid.reshape(B, 1, L)
-        nbr = gather_points(torch.cat((src_xyz, coarse_feat.reshape(B, C, Hc * Wc)), 1), idx)  # [B, 3+C, K, L]
+        src = torch.cat((coarse.xyz.reshape(B, 3, Hc * Wc), coarse_feat.reshape(B, C, Hc * Wc)), 1)
+        nbr = gather_points(src, idx)  # [B, 3+C, K, L]
         x = torch.cat((nbr[:, :3] - ctr[:, :, None], nbr[:, 3:]), 1) * ok[:, None].to(ctr.dtype)
-        pooled = masked_max(self.mlp(x), ok)  # [B, 128→64, L]
+        pooled = masked_max(self.mlp(x), ok)  # [B, 64, L]
         dense = fine.feat.reshape(B, -1, L)  # [B, Cf, L]
         out = self.mlp2(torch.cat((pooled, dense), 1)[..., None])[..., 0]  # [B, D, L]
         out = out * fine.valid.reshape(B, 1, L).to(out.dtype)  # invalid fine pixels carry nothing

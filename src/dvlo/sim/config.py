@@ -39,9 +39,13 @@ class LidarConfig:
     min_range: float = 1.0  # m
     max_range: float = 120.0  # m
     range_noise: float = 0.02  # m, sigma of the Gaussian range noise; 0 gives noise-free returns (tests)
-    random_dropout: float = 0.03  # share of returns lost at random
-    grazing_cos: float = 0.08  # returns with cos(incidence) below this are lost (ramping up from 2x this)
-    dark_energy: float = 0.006  # returns with albedo*cos/(r/10 m)^2 below this are lost (dark, far surfaces)
+    beam_jitter_deg: float = 0.1  # per-laser elevation calibration error (a fixed pattern, like a real unit's)
+    random_dropout: float = 0.02  # share of returns lost at random
+    grazing_cos: float = 0.015  # returns with cos(incidence) below this are lost (ramping up from 2x this)
+    dark_energy: float = 0.0003  # returns with albedo*cos/(r/10 m)^2 below this are lost (dark, far surfaces)
+    # The ego car under the sensor: rays into this box (velodyne frame, m) return nothing (KITTI's lowest rings
+    # lose their rear and front sectors this way).
+    ego_box: tuple[float, float, float, float, float] = (-2.0, 0.9, -0.75, 0.75, -0.55)  # x0, x1, y0, y1, roof z
     glass_dropout: float = 0.6  # share of returns lost on window glass (the beam passes through)
     dropouts: bool = True  # False: keep every ray that hits (tests of geometry)
     height: float = 1.73  # m, LiDAR above the road (KITTI's rig)

@@ -24,11 +24,25 @@ from dvlo.sim.mesh import Material
 def beam_elevations(cfg: LidarConfig) -> np.ndarray:
     """[beams] elevation angles (deg), top beam first."""
     if cfg.layout == "uniform":
-        return np.linspace(cfg.fov_up_deg, cfg.fov_down_deg, cfg.beams)
-    half = cfg.beams // 2
-    upper = np.linspace(cfg.fov_up_deg, cfg.fov_up_deg - (half - 1) / 3.0, half)  # 1/3 deg
-    lower = np.linspace(upper[-1] - 0.5, cfg.fov_down_deg, cfg.beams - half)  # ~1/2 deg
-    return np.r_[upper, lower]
+        el = np.linspace(cfg.fov_up_deg, cfg.fov_down_deg, cfg.beams)
+    else:
+        half = cfg.beams // 2
+        upper = np.linspace(cfg.fov_up_deg, cfg.fov_up_deg - (half - 1) / 3.0, half)  # 1/3 deg
+        lower = np.linspace(upper[-1] - 0.5, cfg.fov_down_deg, cfg.beams - half)  # ~1/2 deg
+        el = np.r_[upper, lower]
+    # A fixed per-laser calibration error (the same for every simulated unit), end beams kept at the spec's limits.
+    jitter = np.random.default_rng(64).uniform(-1.0, 1.0, cfg.beams) * cfg.beam_jitter_deg
+    jitter[[0, -1]] = 0.0
+    return el + jitter
+
+
+def ego_blocked(cfg: LidarConfig, dirs: np.ndarray) -> np.ndarray:
+    """Rays [N, 3] (velodyne frame) that hit the ego car's roof box below the sensor: no return [N]."""
+    x0, x1, y0, y1, roof = cfg.ego_box
+    down = dirs[:, 2] < -1e-6
+    t = np.where(down, roof / np.where(down, dirs[:, 2], -1.0), np.inf)  # distance to the roof plane
+    x, y = dirs[:, 0] * t, dirs[:, 1] * t
+    return down & (x > x0) & (x < x1) & (y > y0) & (y < y1)
 
 
 def ray_directions(cfg: LidarConfig, azimuth_offset: float = 0.0) -> np.ndarray:

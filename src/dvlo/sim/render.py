@@ -120,7 +120,7 @@ class FrameRenderer:
         dirs_w = dirs_l @ T[:3, :3].T
         origin = T[:3, 3]
         hits = cast_both(static, dyn[0], origin, dirs_w, np.full(len(dirs_w), cfg.max_range, np.float32))
-        hits.t[hits.t < cfg.min_range] = np.inf
+        hits.t[(hits.t < cfg.min_range) | lidar.ego_blocked(cfg, dirs_l)] = np.inf
         surf = self.surfaces(hits, origin, dirs_w, static, *dyn)
         t = hits.t[hits.hit]
         cos_inc = np.abs((surf.n * dirs_w[hits.hit]).sum(1))

@@ -350,7 +350,7 @@ def _fences(mb, rng, road, a, b, objs, side, offset, p):
 
 def _urban(mb, rng, road, a, b, objs):
     for side in (1.0, -1.0):
-        _facades(mb, rng, road, a, b, objs, side, (0.0, 3.0), (8.0, 28.0), (10.0, 18.0), (7.0, 22.0), 0.18, 0.45)
+        _facades(mb, rng, road, a, b, objs, side, (0.0, 6.0), (8.0, 28.0), (10.0, 18.0), (7.0, 22.0), 0.25, 0.45)
         _poles(mb, rng, road, a, b, objs, side, rng.uniform(22, 35), rng.uniform(6.0, 8.0), 0.35)
         _trees(mb, rng, road, a, b, objs, side, 12.0, (-1.2, -0.8), 0.3)
         _parked(mb, rng, road, a, b, objs, side, 0.45)

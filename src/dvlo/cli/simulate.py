@@ -1,0 +1,64 @@
+"""`dvlo simulate`: write simulated KITTI odometry sequences (spec simulator.md), the project's default data."""
+
+from __future__ import annotations
+
+import enum
+import re
+from pathlib import Path
+
+import typer
+
+from dvlo.cli.app import app
+from dvlo.errors import DvloInputError
+
+_SEQUENCE = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+class Preset(str, enum.Enum):
+    urban = "urban"
+    suburban = "suburban"
+    highway = "highway"
+    tunnel = "tunnel"
+    mixed = "mixed"
+
+
+@app.command(
+    "simulate",
+    epilog=(
+        "Examples:  dvlo simulate --out data/sim --sequences 00,01 --frames 200 --seed 0 --workers 2 "
+        "--preview sim.png\n\n"
+        "  dvlo simulate --out data/sim --sequences 05 --frames 300 --trajectory poses/05.txt --with-flow\n\n"
+        "  dvlo simulate --out data/tunnel --sequences 00 --frames 100 --preset tunnel"
+    ),
+)
+def simulate_cmd(
+    out: Path = typer.Option(..., "--out", help="KITTI odometry root to write (sequences/XX/..., poses/XX.txt)."),
+    sequences: str = typer.Option("00", "--sequences", help="Comma-separated sequence names, e.g. 00,01."),
+    frames: int = typer.Option(100, "--frames", min=1, help="Frames per sequence (10 Hz)."),
+    seed: int = typer.Option(0, "--seed", help="Master seed: same seed and arguments give byte-identical files."),
+    preset: Preset = typer.Option(Preset.urban, "--preset", help="Mix of scene types along the road."),
+    trajectory: Path = typer.Option(
+        None, "--trajectory", help="KITTI poses file (cam0, 12 numbers a line) to replay instead of driving."
+    ),
+    with_flow: bool = typer.Option(False, "--with-flow", help="Also write extras/XX: depth, optical and scene flow."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Processes rendering frames in parallel."),
+    preview: Path = typer.Option(None, "--preview", help="Write a contact-sheet PNG of the first sequence."),
+) -> None:
+    """Simulate LiDAR + camera sequences in the exact KITTI odometry layout (HDL-64E, image_2, calib, poses)."""
+    from dvlo.sim import SimConfig, simulate
+
+    names = [s.strip() for s in sequences.split(",") if s.strip()]
+    if not names or any(not _SEQUENCE.match(s) for s in names):
+        raise typer.BadParameter(f"{sequences!r} is not a comma-separated list of names like 00,01",
+                                 param_hint="--sequences")  # fmt: skip
+    if len(set(names)) != len(names):
+        raise typer.BadParameter(f"{sequences!r} names a sequence twice", param_hint="--sequences")
+    if trajectory is not None and not trajectory.is_file():
+        raise DvloInputError(trajectory, "trajectory file not found")
+    cfg = SimConfig.for_preset(preset.value, seed=seed, frames=frames)
+    stats = simulate(out, names, cfg, trajectory, with_flow, workers, preview)
+    for st in stats:
+        typer.echo(f"sequence {st.sequence}: {st.frames} frames, {st.points_mean:.0f} points per scan, "
+                   f"{st.seconds:.1f} s -> {out / 'sequences' / st.sequence}")  # fmt: skip
+    if preview is not None:
+        typer.echo(f"contact sheet -> {preview}")

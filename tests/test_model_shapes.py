@@ -1,0 +1,121 @@
+"""Shapes at the paper size (64×1800 grid, 384×1296 image; spec §2-§3 tables) and at the small preset, on real
+KITTI frames; batches with different N and image sizes; CPU vs CUDA agreement where a GPU exists."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from conftest import RAW_DATE, RAW_DRIVE
+
+from dvlo.model import DVLO, DVLOConfig, batch_frames
+from dvlo.model.inputs import range_image_inputs
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+@pytest.fixture(scope="module")
+def drive(shared_data):
+    from dvlo.data.kitti_raw import KittiRawDrive
+
+    return KittiRawDrive(RAW_DATE, RAW_DRIVE)
+
+
+def check_levels(levels, B, hw, channels):
+    for level, (h, w), c in zip(levels, hw, channels):
+        assert level.xyz.shape == (B, 3, h, w)
+        assert level.valid.shape == (B, h, w)
+        assert level.feat.shape == (B, c, h, w)
+        assert torch.isfinite(level.feat).all()
+
+
+def test_paper_size_shapes(drive):
+    torch.manual_seed(0)
+    cfg = DVLOConfig.paper()
+    assert cfg.level_hw == ((16, 225), (8, 113), (4, 57), (4, 29))  # spec §2 table
+    model = DVLO(cfg).eval()
+    src = batch_frames([drive.scan(1)], [drive.image(1)], drive.calib, cfg)
+    tgt = batch_frames([drive.scan(0)], [drive.image(0)], drive.calib, cfg)
+    assert src.image.shape == (1, 3, 384, 1296)
+    with torch.no_grad():
+        grid = range_image_inputs(src, cfg)
+        assert grid.xyz.shape == (1, 3, 64, 1800) and grid.uv.shape == (1, 64, 1800, 2)
+        assert grid.fusable.any() and (grid.fusable <= grid.valid).all()
+        feats = [f.shape for f in model.image_branch(src.image)]
+        assert feats == [(1, 16, 64, 216), (1, 32, 32, 108), (1, 64, 16, 54), (1, 128, 8, 27)]  # spec §3
+        f1, f2 = model.encode(src), model.encode(tgt)
+        check_levels(f1, 1, cfg.level_hw, (16, 32, 64, 128))
+        out = model.estimate(f1, f2)
+    assert len(out.quats) == len(out.trans) == 4
+    for q, t in zip(out.quats, out.trans):
+        assert q.shape == (1, 4) and t.shape == (1, 3)
+        assert torch.allclose(q.norm(dim=-1), torch.ones(1), atol=1e-5)
+    assert out.matrix.shape == (1, 4, 4)
+
+
+def test_small_preset_batch_of_different_sizes(drive):
+    """Two frames with different N and different image sizes in one batch; the 30 m filter as a config value."""
+    torch.manual_seed(0)
+    cfg = DVLOConfig.small()
+    assert cfg.level_hw == ((8, 113), (4, 57), (2, 29), (2, 15))
+    model = DVLO(cfg).eval()
+    s0, s1 = drive.scan(0), drive.scan(1)[::3]
+    i0, i1 = drive.image(0), drive.image(1)[:150, :500]
+    src = batch_frames([s1, s0], [i1, i0], drive.calib, cfg)
+    tgt = batch_frames([s0, s1[:1000]], [i0, i1], drive.calib, cfg)
+    assert src.points.shape == (2, len(s0), 3) and src.valid.sum(1).tolist() == [len(s1), len(s0)]
+    assert src.image_hw.tolist() == [[150, 500], [192, 648]]  # visible size; the rest is padding / cropped
+    with torch.no_grad():
+        f1 = model.encode(src)
+        check_levels(f1, 2, cfg.level_hw, (8, 16, 32, 64))
+        out = model.estimate(f1, model.encode(tgt))
+    assert out.matrix.shape == (2, 4, 4) and torch.isfinite(out.matrix).all()
+    # the radius filter is a config value: with no filter more pixels are filled
+    near = range_image_inputs(src, cfg).valid.sum()
+    far = range_image_inputs(src, cfg.replace(max_radius_xy=None)).valid.sum()
+    assert far > near
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device in this environment (CPU-only torch)")
+def test_cpu_and_cuda_agree(drive):
+    torch.manual_seed(0)
+    cfg = DVLOConfig.small()
+    model = DVLO(cfg).eval()
+    src = batch_frames([drive.scan(1)], [drive.image(1)], drive.calib, cfg)
+    tgt = batch_frames([drive.scan(0)], [drive.image(0)], drive.calib, cfg)
+    with torch.no_grad():
+        cpu = model(src, tgt)
+        model.cuda()
+        gpu = model(src.to("cuda"), tgt.to("cuda"))
+    for a, b in zip(cpu.quats + cpu.trans, gpu.quats + gpu.trans):
+        assert torch.allclose(a, b.cpu(), atol=1e-3), (a, b)
+
+
+@pytest.mark.parametrize("training", [True, False])
+def test_shared_mlp_context_equals_concatenation(training):
+    """The per-centre context path (used by the cost volume) is the MLP of the explicit concatenation."""
+    from dvlo.model.set_conv import SharedMLP
+
+    torch.manual_seed(0)
+    mlp = SharedMLP(5 + 3, (16, 8)).train(training)
+    with torch.no_grad():
+        for bn in mlp.norms:
+            bn.running_mean.normal_()
+            bn.running_var.uniform_(0.5, 2.0)
+            bn.weight.normal_()
+            bn.bias.normal_()
+    x = torch.randn(2, 5, 4, 7)  # [B, C, K, L]
+    ctx = torch.randn(2, 3, 7)  # [B, Cc, L]
+    explicit = mlp(torch.cat((x, ctx[:, :, None].expand(2, 3, 4, 7)), 1))
+    assert torch.allclose(mlp(x, context=ctx), explicit, atol=1e-5)
+    if not training:  # and the folded-BN eval path equals conv + BN + ReLU done the textbook way
+        ref = torch.cat((x, ctx[:, :, None].expand(2, 3, 4, 7)), 1)
+        for conv, bn in zip(mlp.convs, mlp.norms):
+            ref = torch.relu(bn(conv(ref)))
+        assert torch.allclose(explicit, ref, atol=1e-5)
