@@ -54,14 +54,23 @@ def simulated(root: Path, seq: str) -> dict[str, float]:
     return {"points": arr[:, 0].mean(), "fill": arr[:, 1].mean(), "in_image": arr[:, 2].mean(), "frames": len(rows)}
 
 
-def run(frames: int, preset: str, workers: int, with_flow: bool, root: Path) -> float:
-    """Frames per second of one `simulate` call (world building included, as a user sees it)."""
+def _cpu_seconds() -> float:
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def run(frames: int, preset: str, workers: int, with_flow: bool, root: Path) -> tuple[float, float]:
+    """(frames per second, CPU seconds per frame) of one `simulate` call, world building included.
+
+    CPU seconds do not depend on what else runs on the machine: 2 / (CPU s per frame) is what 2 workers reach
+    on an idle 2-core machine.
+    """
     from dvlo.sim import SimConfig, simulate
 
     cfg = SimConfig.for_preset(preset, seed=0, frames=frames)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _cpu_seconds()
     simulate(root, ["00"], cfg, None, with_flow, workers, progress=False)
-    return frames / (time.perf_counter() - t0)
+    return frames / (time.perf_counter() - t0), (_cpu_seconds() - c0) / frames
 
 
 def main() -> None:
@@ -75,21 +84,24 @@ def main() -> None:
           f"torch threads {torch.get_num_threads()}, python {sys.version.split()[0]}")  # fmt: skip
     print(f"frames per run: {args.frames} at 1241x376 + 64x2000 rays, flow extras: {args.with_flow}")
     print("(timings on a shared machine are noisy; world building is included)\n")
-    print(f"| data | fps, 1 worker | fps, 2 workers | points / scan | grid fill 64x1800 | points in image_2 |")
-    print("|---|---|---|---|---|---|")
+    print("| data | fps, 1 worker | fps, 2 workers | CPU s / frame | points / scan | grid fill 64x1800 | "
+          "points in image_2 |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for preset in args.presets.split(","):
-            f1 = run(args.frames, preset, 1, args.with_flow, Path(tmp) / f"{preset}1")
-            f2 = run(args.frames, preset, 2, args.with_flow, Path(tmp) / f"{preset}2")
+            f1, c1 = run(args.frames, preset, 1, args.with_flow, Path(tmp) / f"{preset}1")
+            f2, c2 = run(args.frames, preset, 2, args.with_flow, Path(tmp) / f"{preset}2")
             st = simulated(Path(tmp) / f"{preset}2", "00")
-            print(f"| sim {preset} | {f1:.2f} | {f2:.2f} | {st['points']:.0f} | {100 * st['fill']:.1f} % | "
+            print(f"| sim {preset} | {f1:.2f} | {f2:.2f} | {c1:.2f} / {c2:.2f} | {st['points']:.0f} | "
+                  f"{100 * st['fill']:.1f} % | "
                   f"{100 * st['in_image']:.1f} % |", flush=True)  # fmt: skip
     real = real_kitti()
-    print(f"| real KITTI raw 2011_09_26_drive_0013 ({real['frames']:.0f} frames) | - | - | {real['points']:.0f} | "
+    print(f"| real KITTI raw 2011_09_26_drive_0013 ({real['frames']:.0f} frames) | - | - | - | {real['points']:.0f} | "
           f"{100 * real['fill']:.1f} % | {100 * real['in_image']:.1f} % |")  # fmt: skip
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     print(f"\npeak resident memory: main process {peak:.0f} MiB, largest worker {child:.0f} MiB")
+    print(f"load average at the end: {os.getloadavg()[0]:.1f} (other jobs on the machine slow the fps columns)")
 
 
 if __name__ == "__main__":

@@ -27,6 +27,18 @@ def shared_data() -> Path:
     return SHARED_DATA
 
 
+@pytest.fixture(scope="module")
+def one_thread():
+    """Torch on one thread for a module: exact, order-fixed reductions, and no OpenMP oversubscription when the
+    machine is shared (use with `pytestmark = pytest.mark.usefixtures("one_thread")`)."""
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
 @dataclass
 class CliResult:
     code: int

@@ -15,12 +15,7 @@ from dvlo.geometry.numpy_se3 import rot_z, se3
 from dvlo.model import DVLO, DVLOConfig, batch_frames
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)  # the test machine has 2 shared cores; 2 threads spin against each other
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def tiny_config(**changes) -> DVLOConfig:

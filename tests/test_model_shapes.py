@@ -12,12 +12,7 @@ from dvlo.model import DVLO, DVLOConfig, batch_frames
 from dvlo.model.inputs import range_image_inputs
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

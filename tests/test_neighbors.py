@@ -17,12 +17,7 @@ from dvlo.model.neighbors import (
 )
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def random_grid(B: int, H: int, W: int, seed: int, fill: float = 0.7):
@@ -62,7 +57,7 @@ CASES = [
 
 @pytest.mark.parametrize("src_hw,out_hw,window,stride,upsample", CASES)
 def test_window_table_matches_brute_force(src_hw, out_hw, window, stride, upsample):
-    table = window_table(src_hw, out_hw, window, stride, upsample)
+    table = window_table(src_hw, out_hw, window, stride, upsample).index
     ref = brute_window(src_hw, out_hw, window, stride, upsample)
     ws = src_hw[1]
     for (h, w), slots in ref.items():
@@ -76,7 +71,7 @@ def test_window_table_matches_brute_force(src_hw, out_hw, window, stride, upsamp
 
 
 def test_columns_wrap_rows_do_not():
-    table = window_table((4, 10), (4, 10), (3, 3), (1, 1))
+    table = window_table((4, 10), (4, 10), (3, 3), (1, 1)).index
     # pixel (0, 0): the left neighbour is column 9 of the same row; the row above is padding
     slots = table[:, 0].tolist()
     assert slots[:3] == [-1, -1, -1]
@@ -94,7 +89,7 @@ def test_unfold_equivalence():
     padded = torch.nn.functional.pad(padded, (0, 0, kh // 2, kh // 2))
     unf = torch.nn.functional.unfold(padded, (kh, kw), stride=(sh, sw))  # [B, 3·S, L]
     Ho, Wo = -(-9 // sh), -(-20 // sw)
-    table = window_table((9, 20), (Ho, Wo), (kh, kw), (sh, sw))
+    table = window_table((9, 20), (Ho, Wo), (kh, kw), (sh, sw)).index
     got = gather_points(xyz.reshape(2, 3, -1), table[None].expand(2, -1, -1))  # [B, 3, S, L]
     got = got * (table >= 0)[None, None]
     assert torch.equal(got.reshape(2, -1, Ho * Wo), unf)
@@ -106,7 +101,7 @@ def _candidates(B, H, W, window, stride, radius, seed):
     Ho, Wo = ctr.shape[-2:]
     table = window_table((H, W), (Ho, Wo), window, stride)
     win = window_candidates(xyz.reshape(B, 3, -1), valid.reshape(B, -1), ctr.reshape(B, 3, -1), table, radius)
-    return xyz, valid, ctr, table, win
+    return xyz, valid, ctr, table.index, win
 
 
 def brute_eligible(xyz, valid, ctr, table, radius):
@@ -167,6 +162,7 @@ def test_knn_exact_in_window():
     v2 = torch.rand(B, H, W, generator=g) < 0.6
     table = window_table((H, W), (H, W), (3, 7))
     win = window_candidates(p2.reshape(B, 3, -1), v2.reshape(B, -1), p1.reshape(B, 3, -1), table)
+    table = table.index
     idx, ok = select_knn(win, K)
     src, ctr, vv = p2.reshape(B, 3, -1), p1.reshape(B, 3, -1), v2.reshape(B, -1)
     for b in range(B):

@@ -18,12 +18,7 @@ from dvlo.model.inputs import FrameBatch
 STEPS = 50  # the pose error is at ~10 % of its start by then (measured)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def cat_batches(batches: list[FrameBatch]) -> FrameBatch:

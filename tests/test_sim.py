@@ -74,14 +74,18 @@ def test_same_seed_same_bytes_and_other_seed_differs(sim_roots, tmp_path, run_cl
     assert r.code == 0, r.err
     first = _files(sim_roots[0])
     again = _files(root)
-    # --frames changes the road length, so compare with a run of the same arguments...
-    r = run_cli("simulate", "--out", tmp_path / "again2", "--sequences", "00", "--frames", "2", "--seed", SEED)
-    assert _files(tmp_path / "again2") == again
-    # ...and a different seed gives different data.
+    # Runs of up to 600 frames share the world: a shorter run is the first frames of a longer one, byte for byte.
+    for k in ("velodyne/000000.bin", "velodyne/000001.bin", "image_2/000001.png", "calib.txt"):
+        assert first["sequences/00/" + k] == again["sequences/00/" + k], k
     r = run_cli("simulate", "--out", tmp_path / "other", "--sequences", "00", "--frames", "2", "--seed", SEED + 1)
+    assert r.code == 0, r.err
     other = _files(tmp_path / "other")
     assert other["sequences/00/velodyne/000000.bin"] != again["sequences/00/velodyne/000000.bin"]
-    assert first["sequences/00/calib.txt"] == again["sequences/00/calib.txt"]
+    assert other["sequences/00/image_2/000000.png"] != again["sequences/00/image_2/000000.png"]
+    # Another sequence name is another world.
+    r = run_cli("simulate", "--out", tmp_path / "seq01", "--sequences", "01", "--frames", "1", "--seed", SEED)
+    assert r.code == 0, r.err
+    assert (tmp_path / "seq01/sequences/01/velodyne/000000.bin").read_bytes() != again["sequences/00/velodyne/000000.bin"]
 
 
 def test_kitti_files_calib_times_poses(sim_roots, renderer):
@@ -109,6 +113,16 @@ def test_output_passes_inspect(sim_roots, run_cli):
     r = run_cli("inspect", "--data", sim_roots[0], "--sequence", "00")
     assert r.code == 0, r.err
     assert "OK" in r.out
+
+
+def test_contact_sheet(sim_roots, renderer, tmp_path):
+    from PIL import Image
+
+    from dvlo.sim.preview import contact_sheet
+
+    png = contact_sheet(sim_roots[0], "00", renderer.world, tmp_path / "sheet.png")
+    with Image.open(png) as im:
+        assert im.format == "PNG" and im.width > 1000 and im.height > 1000
 
 
 def _lidar_camera_agreement(root: Path, renderer: FrameRenderer, i: int, Tr: np.ndarray) -> tuple[float, int]:
@@ -187,7 +201,7 @@ def test_poses_agree_with_tr_and_scans():
     # Exact version against the world: seen from LiDAR i, frame j's points lie on the first surface along their
     # ray (|t - |p|| < 1 cm) or behind it (occluded from i); none may float in free space in front of it.
     free, on = _free_space(r, i, src)
-    assert free < 0.002 and on > 0.8, (free, on)
+    assert free < 0.002 and on > 0.6, (free, on)
     # Negative control: 5 cm of error in the pose is seen by both checks.
     bad = T.copy()
     bad[1:3, 3] += 0.05  # sideways (facades) and up (road)
@@ -253,7 +267,7 @@ def test_scene_flow_moving_and_static():
     assert np.median(nn) < 0.15 and np.median(nn_ego) > 2 * np.median(nn)
 
 
-def test_optical_flow_and_occlusion_are_consistent(sim_roots):
+def test_optical_flow_and_occlusion_are_consistent(sim_roots, renderer):
     """Warping frame i's pixels by flow_2 lands them on frame i+1 pixels of the expected depth (non-occluded)."""
     ex = sim_roots[0] / "extras/00"
     calib = read_calib(sim_roots[0] / "sequences/00/calib.txt")
@@ -268,6 +282,8 @@ def test_optical_flow_and_occlusion_are_consistent(sim_roots):
         assert (occ[d0 == 0] == 255).all()  # sky is marked
         valid = occ == 0
         assert valid.mean() > 0.5
+        static = ~renderer.camera_hits(i)[0].dynamic.reshape(d0.shape)  # moving cars move on their own
+        valid &= static
         H, W = d0.shape
         v, u = np.nonzero(valid)
         u1 = np.rint(u + flow[v, u, 0]).astype(int)

@@ -38,8 +38,8 @@ def _train(run_cli, root, out, *extra):
     return r
 
 
-def test_resume_continues_exactly(raw_root, tmp_path, run_cli):
-    torch.set_num_threads(1)  # reductions in one fixed order: the comparison below is exact
+def test_resume_continues_exactly(raw_root, tmp_path, run_cli, one_thread):
+    # One thread: reductions in one fixed order, so the comparison below is exact.
     _train(run_cli, raw_root, tmp_path / "a")
     # 5 pairs, batch 2 -> 2 steps per epoch; stop inside epoch 1 after step 3, then resume.
     _train(run_cli, raw_root, tmp_path / "b", "--max-steps", "3")
@@ -51,7 +51,6 @@ def test_resume_continues_exactly(raw_root, tmp_path, run_cli):
     for name in ("config.json", "state.pt", "last.pt", "best.pt", "log.csv"):
         assert (tmp_path / "b" / name).is_file()
     assert list((tmp_path / "b" / "tb").iterdir())
-    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
 
 
 def test_ddp_two_cpu_processes_hold_identical_weights(raw_root, tmp_path):

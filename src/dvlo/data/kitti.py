@@ -142,10 +142,10 @@ class KittiOdometrySequence:
             raise DvloInputError(self.image_paths[0], f"unreadable image ({e.__class__.__name__})") from None
 
     def scan(self, i: int) -> np.ndarray:
-        return self._frame_call(i, read_scan, self.scan_paths[i])
+        return frame_call(i, read_scan, self.scan_paths[i])
 
     def image(self, i: int) -> np.ndarray:
-        return self._frame_call(i, read_image, self.image_paths[i])
+        return frame_call(i, read_image, self.image_paths[i])
 
     def frame(self, i: int) -> Frame:
         pose = None if self.poses is None else self.poses[i]
@@ -154,15 +154,16 @@ class KittiOdometrySequence:
     def __getitem__(self, i: int) -> Frame:
         return self.frame(i)
 
-    @staticmethod
-    def _frame_call(i: int, fn, path: Path):
-        try:
-            return fn(path)
-        except FrameError:
-            raise
-        except DvloInputError as e:
-            # Long runs must say which frame failed (spec data-formats.md).
-            raise FrameError(e.path, i, e.problem) from None
+
+def frame_call(i: int, fn, path: Path):
+    """Run a per-frame reader; a bad file becomes a FrameError that says which frame it was (a long run must say
+    which frame failed, spec data-formats.md)."""
+    try:
+        return fn(path)
+    except FrameError:
+        raise
+    except DvloInputError as e:
+        raise FrameError(e.path, i, e.problem) from None
 
 
 def list_sequences(root: str | Path) -> list[str]:

@@ -31,8 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from dvlo.data.calib import Calib
-from dvlo.data.kitti import Frame, read_image, read_scan
-from dvlo.errors import DvloInputError, FrameError
+from dvlo.data.kitti import Frame, frame_call, read_image, read_scan
+from dvlo.errors import DvloInputError
 
 # The 30 OXTS fields in file order (oxts/dataformat.txt; that file names the z acceleration "ay" twice).
 OXTS_FIELDS = (
@@ -346,24 +346,14 @@ class KittiRawDrive:
 
     def scan(self, i: int) -> np.ndarray:
         """[N, 4] float32 raw (not de-skewed) sweep of frame i."""
-        return _frame_call(i, read_scan, self.scan_paths[i])
+        return frame_call(i, read_scan, self.scan_paths[i])
 
     def image(self, i: int) -> np.ndarray:
         """[H, W, 3] uint8 rectified image_02 of frame i."""
-        return _frame_call(i, read_image, self.image_paths[i])
+        return frame_call(i, read_image, self.image_paths[i])
 
     def frame(self, i: int) -> Frame:
         return Frame(i, self.scan(i), self.image(i), float(self.times[i]), self.poses[i])
 
     def __getitem__(self, i: int) -> Frame:
         return self.frame(i)
-
-
-def _frame_call(i: int, fn, path: Path):
-    """Run a per-frame reader; a bad file becomes a FrameError that says which frame it was."""
-    try:
-        return fn(path)
-    except FrameError:
-        raise
-    except DvloInputError as e:
-        raise FrameError(e.path, i, e.problem) from None

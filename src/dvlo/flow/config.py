@@ -107,9 +107,10 @@ class FlowNetConfig(BaseModel):
     @classmethod
     def tiny(cls, **overrides: Any) -> FlowNetConfig:
         """Unit tests: 512 points and the narrowest layers (images are whatever the test builds)."""
-        return cls.small(n_points=512, enc2d_channels=(8, 8, 16, 16, 24, 24), est2d_channels=(16, 16, 16, 8, 8),
-                         context_channels=(16, 16, 16, 8, 8, 8), enc3d_channels=(8, 16, 16, 24, 24),
-                         est3d_channels=(16, 16), cost3d_channels=16, image_scale=1.0, **overrides)
+        base = dict(n_points=512, enc2d_channels=(8, 8, 16, 16, 24, 24), est2d_channels=(16, 16, 16, 8, 8),
+                    context_channels=(16, 16, 16, 8, 8, 8), enc3d_channels=(8, 16, 16, 24, 24),
+                    est3d_channels=(16, 16), cost3d_channels=16, image_scale=1.0)
+        return cls.small(**{**base, **overrides})
 
     def to_dict(self) -> dict[str, Any]:
         return self.model_dump(mode="json")

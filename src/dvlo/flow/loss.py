@@ -39,9 +39,9 @@ def flow_loss(out: FlowOutput, x: FlowInputs, cfg: FlowNetConfig) -> tuple[Tenso
     l2, t2 = loss_2d(out, x, cfg.loss_weights)
     l3, t3 = loss_3d(out, x, cfg.loss_weights)
     total = cfg.loss_weight_2d * l2 + cfg.loss_weight_3d * l3
-    parts = {"loss": float(total), "loss2d": float(l2), "loss3d": float(l3)}
-    parts.update({f"epe2d_l{i}": float(t) for i, t in enumerate(t2)})
-    parts.update({f"epe3d_l{i}": float(t) for i, t in enumerate(t3)})
+    parts = {"loss": float(total.detach()), "loss2d": float(l2.detach()), "loss3d": float(l3.detach())}
+    parts.update({f"epe2d_l{i}": float(t.detach()) for i, t in enumerate(t2)})
+    parts.update({f"epe3d_l{i}": float(t.detach()) for i, t in enumerate(t3)})
     return total, parts
 
 

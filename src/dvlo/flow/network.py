@@ -64,7 +64,8 @@ class FlowCollate:
         if any(len(s.pc1) != n or len(s.pc2) != n for s in samples):
             raise ValueError("a batch needs the same number of points in every cloud")
         if n // cfg.level_fraction[-1] < cfg.k_pointconv:
-            raise ValueError(f"{n} points are too few for this network (needs {cfg.k_pointconv * cfg.level_fraction[-1]})")
+            need = cfg.k_pointconv * cfg.level_fraction[-1]
+            raise ValueError(f"{n} points per cloud are too few for this network (it needs {need})")
         h, w = max(1, round(h0 * cfg.image_scale)), max(1, round(w0 * cfg.image_scale))
         m = cfg.image_multiple
         hp, wp = -(-h // m) * m, -(-w // m) * m

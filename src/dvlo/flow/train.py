@@ -325,13 +325,15 @@ class FlowTrainer:
                     stopped = "max_steps"
                 elif cfg.max_minutes is not None and time.monotonic() - start > 60 * cfg.max_minutes:
                     stopped = "max_minutes"
-                if stopped or (cfg.checkpoint_every_steps and self.global_step % cfg.checkpoint_every_steps == 0):
-                    self.save()
                 if stopped:
                     break
-            if stopped is None:
+                if cfg.checkpoint_every_steps and self.global_step % cfg.checkpoint_every_steps == 0:
+                    self.save()
+            if self.step_in_epoch >= self.steps_per_epoch:  # end of epoch (also when a budget ends exactly here)
                 self.epoch, self.step_in_epoch = self.epoch + 1, 0
-                self._end_of_epoch()
+                self._end_of_epoch()  # validate, checkpoint, keep the best on validation only
+            elif stopped:
+                self.save()
         self.logger.close()
         return {"epoch": self.epoch, "global_step": self.global_step, "stopped": stopped or "epochs",
                 "best_val_epe3d": None if math.isinf(self.best_epe3d) else self.best_epe3d}

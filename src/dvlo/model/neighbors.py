@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -37,6 +38,14 @@ def effective_window(window: tuple[int, int], src_w: int) -> tuple[int, int]:
     return kh, max(1, min(kw, max_w))
 
 
+class WindowTable(NamedTuple):
+    """A window as flat source indices, with the two derived forms every search needs, computed once and cached."""
+
+    index: Tensor  # [S, L] long flat source pixel, −1 on padded rows
+    flat: Tensor  # [1, 1, S·L] the same, clamped to 0 (ready for gather; padded slots are masked by `inside`)
+    inside: Tensor  # [S, L] bool: slot inside the grid
+
+
 @lru_cache(maxsize=256)
 def _window_table_cached(
     src_hw: tuple[int, int],
@@ -45,14 +54,14 @@ def _window_table_cached(
     stride: tuple[int, int],
     upsample: bool,
     device: str,
-) -> Tensor:
+) -> WindowTable:
     # Built outside inference mode even when first asked for inside it (the streaming API): a cached inference
     # tensor could not be saved for backward when the same shapes are later used in training.
     with torch.inference_mode(False):
         return _build_table(src_hw, out_hw, window, stride, upsample, device)
 
 
-def _build_table(src_hw, out_hw, window, stride, upsample, device) -> Tensor:
+def _build_table(src_hw, out_hw, window, stride, upsample, device) -> WindowTable:
     hs, ws = src_hw
     ho, wo = out_hw
     kh, kw = effective_window(window, ws)
@@ -68,8 +77,8 @@ def _build_table(src_hw, out_hw, window, stride, upsample, device) -> Tensor:
     cols = (cw[None, None, None, :] + dw[None, :, None, None]) % ws  # [1, kw, 1, Wo]: columns wrap
     flat = rows * ws + cols  # [kh, kw, Ho, Wo]
     inside = (rows >= 0) & (rows < hs)  # rows are zero-padded, never wrapped
-    flat = torch.where(inside, flat, torch.full_like(flat, -1))
-    return flat.reshape(kh * kw, ho * wo).contiguous()  # [S, L]
+    flat = torch.where(inside, flat, torch.full_like(flat, -1)).reshape(kh * kw, ho * wo).contiguous()  # [S, L]
+    return WindowTable(flat, flat.clamp_min(0).reshape(1, 1, -1), flat >= 0)
 
 
 def window_table(
@@ -79,8 +88,8 @@ def window_table(
     stride: tuple[int, int] = (1, 1),
     upsample: bool = False,
     device: torch.device | str = "cpu",
-) -> Tensor:
-    """Flat source-pixel index of every window slot of every output pixel: `[S, L]` long, −1 for padded rows.
+) -> WindowTable:
+    """Flat source-pixel index of every window slot of every output pixel: `.index` `[S, L]`, −1 for padded rows.
 
     S = kh·kw (width clamped, see `effective_window`), L = H_out·W_out. Cached per shape and device: the table is
     a constant of the architecture, so the streaming path never rebuilds it.
@@ -101,7 +110,7 @@ def _slot_keys_cached(slots: int, seed: int, device: str) -> Tensor:
 class Window:
     """The candidate neighbours of L centres: source index `[B, S, L]` and eligibility `[B, S, L]`."""
 
-    index: Tensor  # [1 or B, S, L] long flat source pixel (−1 on padded rows)
+    index: Tensor  # [1 or B, S, L] long flat source pixel (clamped: padded rows read pixel 0 and are not ok)
     ok: Tensor  # [B, S, L] bool: slot inside the grid, source valid (and within the radius, when one is given)
     d2: Tensor  # [B, S, L] squared distance to the centre
 
@@ -118,26 +127,26 @@ def window_candidates(
     src_xyz: Tensor,
     src_valid: Tensor,
     ctr_xyz: Tensor,
-    table: Tensor,
+    table: WindowTable,
     radius: float | None = None,
 ) -> Window:
     """Eligible window slots for each centre.
 
-    `src_xyz` `[B, 3, HW_src]`, `src_valid` `[B, HW_src]`, `ctr_xyz` `[B, 3, L]`, `table` `[S, L]` from
-    `window_table`. A slot is eligible when it is inside the grid, its source pixel is valid and (if `radius` is
-    given) it lies within `radius` of the centre.
+    `src_xyz` `[B, 3, HW_src]`, `src_valid` `[B, HW_src]`, `ctr_xyz` `[B, 3, L]`, `table` from `window_table`.
+    A slot is eligible when it is inside the grid, its source pixel is valid and (if `radius` is given) it lies
+    within `radius` of the centre.
     """
     B = src_xyz.shape[0]
-    S, L = table.shape
-    flat = table.clamp_min(0).reshape(1, 1, S * L)  # [1, 1, S·L]
+    S, L = table.index.shape
+    flat = table.flat  # [1, 1, S·L]
     # gather with an expanded index: several times faster on CPU than index_select along the last dim (profiled).
     # Selection is discrete, so d² needs no gradient (and the in-place ops below need no autograd history).
     nbr = src_xyz.detach().gather(2, flat.expand(B, 3, S * L)).view(B, 3, S, L)  # [B, 3, S, L]
     d2 = nbr.sub_(ctr_xyz.detach()[:, :, None, :]).square_().sum(1)  # [B, S, L]
-    ok = src_valid.gather(1, flat[0].expand(B, S * L)).view(B, S, L) & (table >= 0)  # [B, S, L]
+    ok = src_valid.gather(1, flat[0].expand(B, S * L)).view(B, S, L) & table.inside  # [B, S, L]
     if radius is not None:
         ok = ok & (d2 <= radius * radius)
-    return Window(table[None], ok, d2)
+    return Window(flat.view(1, S, L), ok, d2)
 
 
 def select_random_k(win: Window, k: int, training: bool, seed: int = 0) -> tuple[Tensor, Tensor]:
@@ -182,6 +191,7 @@ def strided_centres(xyz: Tensor, valid: Tensor, stride: tuple[int, int]) -> tupl
 
 __all__ = [
     "Window",
+    "WindowTable",
     "effective_window",
     "gather_points",
     "select_knn",

@@ -58,6 +58,6 @@ def pixel_rays(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
 
 def project(points_cam0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """cam0 points [N, 3] -> (image_2 pixel coordinates (u, v) [N, 2], depth = third row of P2 · [X; 1] [N])."""
-    img = points_cam0 @ K.T + projection("P2")[:, 3]
+    img = np.einsum("ij,nj->ni", K, points_cam0) + projection("P2")[:, 3]  # einsum: no BLAS threads
     depth = img[:, 2]
     return img[:, :2] / np.where(np.abs(depth) < 1e-9, 1e-9, depth)[:, None], depth

@@ -46,7 +46,7 @@ class LidarConfig:
     # The ego car under the sensor: rays into this box (velodyne frame, m) return nothing (KITTI's lowest rings
     # lose their rear and front sectors this way).
     ego_box: tuple[float, float, float, float, float] = (-2.0, 0.9, -0.75, 0.75, -0.55)  # x0, x1, y0, y1, roof z
-    glass_dropout: float = 0.6  # share of returns lost on window glass (the beam passes through)
+    glass_dropout: float = 0.6  # share of returns lost on car glass (the beam passes through)
     dropouts: bool = True  # False: keep every ray that hits (tests of geometry)
     height: float = 1.73  # m, LiDAR above the road (KITTI's rig)
 

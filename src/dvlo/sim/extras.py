@@ -47,7 +47,7 @@ def image_flow(r, i: int, hits, surf, dyn0, static, dyn1) -> tuple[np.ndarray, n
     h = hits.hit
     p1 = advance(surf.p, surf.car, dyn0[2], dyn1[2])
     T1 = r.cam0_pose(i + 1)
-    X1 = (p1 - T1[:3, 3]) @ T1[:3, :3]  # cam0 coordinates at i+1, [N, 3]
+    X1 = np.einsum("ji,nj->ni", T1[:3, :3], p1 - T1[:3, 3])  # cam0 coordinates at i+1, [N, 3]
     uv1, depth1 = camera.project(X1)
     rr, cc = np.divmod(np.flatnonzero(h), W)
     flow = np.zeros((H * W, 2), np.float32)
@@ -73,7 +73,7 @@ def scene_flow(r, i: int, ret, poses0: np.ndarray, poses1: np.ndarray) -> np.nda
     """[N, 3] float32: the point at i+1 in LiDAR frame i+1 minus the point at i in LiDAR frame i (noise-free)."""
     p1 = advance(ret.world, ret.car, poses0, poses1)
     T1 = r.lidar_pose(i + 1)
-    local1 = (p1 - T1[:3, 3]) @ T1[:3, :3]
+    local1 = np.einsum("ji,nj->ni", T1[:3, :3], p1 - T1[:3, 3])
     return (local1 - ret.clean).astype(np.float32)
 
 

@@ -6,8 +6,9 @@ spreads 64 beams evenly over +2.0..-24.8 deg. Every frame the firing azimuths sh
 step (the spinning head never fires at the same angles twice).
 
 Scans are motion-compensated like KITTI odometry scans: the whole scan is taken at the frame's pose.
-Returns are lost at grazing incidence, on dark far surfaces, on window glass and at random; reflectance comes
-from the surface's near-infrared albedo and the incidence angle; the sky returns nothing.
+Returns are lost at grazing incidence, on dark far surfaces, on car glass, into the ego car's roof and at
+random; reflectance comes from the surface's near-infrared albedo and the incidence angle; the sky returns
+nothing.
 Output: velodyne frame (x forward, y left, z up), float32 x, y, z, reflectance, ring by ring from the top beam.
 """
 

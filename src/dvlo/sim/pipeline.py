@@ -20,7 +20,7 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from dvlo.data.kitti import KittiOdometryWriter
+from dvlo.data.kitti import KittiOdometryWriter, write_scan
 from dvlo.fileio import atomic_dir, write_bytes_atomic
 from dvlo.sim.camera import kitti_calib
 from dvlo.sim.config import SimConfig
@@ -52,14 +52,24 @@ def _npy_bytes(a: np.ndarray) -> bytes:
 
 def _png_gray(a: np.ndarray) -> bytes:
     buf = io.BytesIO()
-    Image.fromarray(a, mode="L").save(buf, format="PNG")
+    Image.fromarray(a).save(buf, format="PNG", compress_level=1)
+    return buf.getvalue()
+
+
+def _png_fast(image: np.ndarray) -> bytes:
+    """PNG at zlib level 1: a noisy 1241x376 frame encodes ~4x faster than at the default level 6, ~15 % larger."""
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="PNG", compress_level=1)
     return buf.getvalue()
 
 
 def write_frame(root: Path, sequence: str, i: int, data: FrameData, with_flow: bool) -> None:
-    KittiOdometryWriter(root, sequence).write_frame(i, data.scan, data.image)
-    ex = root / "extras" / sequence
+    writer = KittiOdometryWriter(root, sequence)  # the KITTI layout: sequences/XX/{velodyne,image_2}
     name = f"{i:06d}"
+    write_scan(writer.dir / "velodyne" / f"{name}.bin", data.scan)
+    # PNG encoding was the largest single cost of a frame: write image_2 with fast compression.
+    write_bytes_atomic(writer.dir / "image_2" / f"{name}.png", _png_fast(data.image))
+    ex = root / "extras" / sequence
     if with_flow:
         write_bytes_atomic(ex / "depth_2" / f"{name}.npy", _npy_bytes(data.depth))
     if data.flow is not None:

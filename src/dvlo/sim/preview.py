@@ -33,8 +33,8 @@ def contact_sheet(root: str | Path, sequence: str, world, out_png: str | Path, f
     seq = KittiOdometrySequence(root, sequence)  # reads the files as written, calib.txt included
     n = len(seq)
     frames = frames or sorted({0, n // 2, n - 1})
-    fig = plt.figure(figsize=(16, 4.2 * len(frames) / 1.6 + 8), dpi=90)
-    gs = fig.add_gridspec(len(frames) + 2, 2, height_ratios=[1] * len(frames) + [1.4, 1.4])
+    fig = plt.figure(figsize=(16, 4.9 * len(frames) + 8), dpi=80)
+    gs = fig.add_gridspec(len(frames) + 1, 2, height_ratios=[4.9] * len(frames) + [8])
     P2, Tr = seq.calib.P2, seq.calib.Tr
     for row, i in enumerate(frames):
         ax = fig.add_subplot(gs[row, :])
@@ -53,11 +53,11 @@ def contact_sheet(root: str | Path, sequence: str, world, out_png: str | Path, f
         ax.set_title(f"sequence {sequence}, frame {i}: image_2 with {inside.sum()} of {len(scan)} LiDAR points "
                      "projected through calib.txt (colour = depth, m)", fontsize=9)  # fmt: skip
         ax.axis("off")
-        fig.colorbar(sc, ax=ax, fraction=0.015, pad=0.01)
+        fig.colorbar(sc, ax=ax, fraction=0.012, pad=0.005)
 
-    ax = fig.add_subplot(gs[len(frames) :, 0])
+    ax = fig.add_subplot(gs[len(frames), 0])
     _bev(ax, world, seq, PolyCollection, zoom=False)
-    ax = fig.add_subplot(gs[len(frames) :, 1])
+    ax = fig.add_subplot(gs[len(frames), 1])
     _bev(ax, world, seq, PolyCollection, zoom=True)
     fig.tight_layout()
     with atomic_path(out_png) as tmp:

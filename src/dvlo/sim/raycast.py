@@ -28,7 +28,7 @@ class Scene:
         self.mesh = mesh
         self.origin = np.asarray(origin, dtype=np.float64)
         self.empty = len(mesh.faces) == 0
-        self.normals = mesh.normals if not self.empty else np.zeros((0, 3))
+        self.normals = (mesh.normals if not self.empty else np.zeros((0, 3))).astype(np.float32)  # [F, 3]
         if not self.empty:
             self._scene = rtcore_scene.EmbreeScene()
             TriangleMesh(

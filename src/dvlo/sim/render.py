@@ -13,9 +13,7 @@ import numpy as np
 
 from dvlo.sim import camera, lidar, textures
 from dvlo.sim.config import SimConfig
-from dvlo.sim.mesh import Mesh
 from dvlo.sim.raycast import ChunkedWorld, Hits, Scene, cast_both
-from dvlo.sim.traffic import CAR
 from dvlo.sim.world import World
 
 INV_TR = np.linalg.inv(camera.TR)
@@ -53,7 +51,8 @@ class FrameRenderer:
         self.world, self.cfg, self.key = world, cfg, sequence_key
         self.chunks = ChunkedWorld(world.mesh, world.road, cfg.world.chunk_m, cfg.world.chunk_margin_m)
         H, W = cfg.camera.height, cfg.camera.width
-        self.pix_dirs, self.pix_zfac = camera.pixel_rays(H, W)  # [H*W, 3], [H*W]
+        pix_dirs, self.pix_zfac = camera.pixel_rays(H, W)  # [H*W, 3], [H*W]
+        self.pix_dirs = pix_dirs.astype(np.float32)  # Embree takes float32 rays anyway
         rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, sequence_key, 7]))
         self._exposure_phase = rng.uniform(0, 2 * np.pi, 3)
         self._exposure_period = rng.uniform(4.0, 20.0, 3)  # s
@@ -86,25 +85,27 @@ class FrameRenderer:
 
     # ------------------------------------------------------------ hits
     def surfaces(self, hits: Hits, origin, dirs, static: Scene, dyn: Scene, car_of_face, car_poses) -> Surface:
-        h = hits.hit
+        h = np.flatnonzero(hits.hit)
         t, face, dynm = hits.t[h], hits.face[h], hits.dynamic[h]
-        d = np.broadcast_to(dirs, (len(hits.t), 3))[h]
-        p = np.broadcast_to(origin, (len(hits.t), 3))[h] + d * t[:, None]
+        d = dirs[h]  # [N, 3]
+        p = origin + d * t[:, None]  # [N, 3] world hit points
         fs = np.where(dynm, 0, face)
-        fd = np.where(dynm, face, 0)
-        n = np.where(dynm[:, None], dyn.normals[fd] if len(dyn.normals) else 0.0, static.normals[fs])
-        wf = static.face_index[fs]
-        mesh: Mesh = self.world.mesh
-        mat = np.where(dynm, dyn.mesh.material[fd] if len(dyn.normals) else 0, mesh.material[wf])
-        obj = np.where(dynm, dyn.mesh.obj[fd] if len(dyn.normals) else 0, mesh.obj[wf])
-        car = np.where(dynm, car_of_face[fd] if len(car_of_face) else -1, -1)
-        n = np.where(((n * d).sum(1) > 0)[:, None], -n, n)  # face the viewer
-        tex_p, tex_n = p.copy(), n.copy()
+        n = static.normals[fs]
+        mat, obj = static.mesh.material[fs].astype(np.int64), static.mesh.obj[fs].astype(np.int64)
+        car = np.full(len(h), -1, np.int64)
+        if dynm.any():  # most rays hit the static world: patch the few that hit moving cars
+            k = np.flatnonzero(dynm)
+            fd = face[k]
+            n[k], mat[k], obj[k], car[k] = dyn.normals[fd], dyn.mesh.material[fd], dyn.mesh.obj[fd], car_of_face[fd]
+        flip = np.einsum("ij,ij->i", n, d) > 0
+        n[flip] *= -1  # face the viewer
+        tex_p, tex_n = p, n
         if dynm.any():
-            T = car_poses[car[dynm]]  # [K, 4, 4]
-            tex_p[dynm] = np.einsum("kji,kj->ki", T[:, :3, :3], p[dynm] - T[:, :3, 3])  # car body frame
-            tex_n[dynm] = np.einsum("kji,kj->ki", T[:, :3, :3], n[dynm])
-        return Surface(p, n, mat.astype(np.int64), obj.astype(np.int64), dynm, car, tex_p, tex_n)
+            tex_p, tex_n = p.copy(), n.copy()
+            T = car_poses[car[k]]  # [K, 4, 4]
+            tex_p[k] = np.einsum("kji,kj->ki", T[:, :3, :3], p[k] - T[:, :3, 3])  # car body frame
+            tex_n[k] = np.einsum("kji,kj->ki", T[:, :3, :3], n[k])
+        return Surface(p, n, mat, obj, dynm, car, tex_p, tex_n)
 
     def _albedo(self, s: Surface, footprint: np.ndarray) -> np.ndarray:
         return textures.albedo(self.world, s.tex_p, s.tex_n, s.mat, s.obj, footprint)
@@ -117,7 +118,7 @@ class FrameRenderer:
         dyn = dyn or self.dynamic_scene(self.time(i))
         T = self.lidar_pose(i)
         dirs_l = lidar.ray_directions(cfg, rng.random())
-        dirs_w = dirs_l @ T[:3, :3].T
+        dirs_w = np.einsum("ij,nj->ni", T[:3, :3], dirs_l)  # einsum, not BLAS: no thread contention
         origin = T[:3, 3]
         hits = cast_both(static, dyn[0], origin, dirs_w, np.full(len(dirs_w), cfg.max_range, np.float32))
         hits.t[(hits.t < cfg.min_range) | lidar.ego_blocked(cfg, dirs_l)] = np.inf
@@ -142,7 +143,7 @@ class FrameRenderer:
         dyn = dyn or self.dynamic_scene(self.time(i))
         T = self.cam0_pose(i)
         origin = T[:3, :3] @ camera.CAM2_CENTRE + T[:3, 3]
-        dirs = self.pix_dirs @ T[:3, :3].T
+        dirs = np.einsum("ij,nj->ni", T[:3, :3].astype(np.float32), self.pix_dirs)  # [H*W, 3]
         tmax = np.full(len(dirs), self.cfg.camera.max_distance, np.float32)
         hits = cast_both(static, dyn[0], origin, dirs, tmax)
         return hits, self.surfaces(hits, origin, dirs, static, *dyn), origin, dirs
@@ -196,4 +197,4 @@ class FrameRenderer:
         return out
 
 
-__all__ = ["FrameRenderer", "FrameData", "CAR"]
+__all__ = ["FrameData", "FrameRenderer", "Surface"]

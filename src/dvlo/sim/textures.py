@@ -100,17 +100,28 @@ def surface_coords(p: np.ndarray, n: np.ndarray, base_z: np.ndarray) -> tuple[np
 
 def albedo(world, p, n, mat, obj, footprint) -> np.ndarray:
     """Linear RGB albedo [N, 3] of hits at p [N, 3] with facing normals n [N, 3], material [N], object [N]."""
-    N = len(p)
-    p, n, footprint = p.astype(np.float32), n.astype(np.float32), footprint.astype(np.float32)
-    out = np.zeros((N, 3), np.float32)
-    col = world.obj_color[obj].astype(np.float32)
-    par = world.obj_param[obj].astype(np.float32)
-    a, b = surface_coords(p, n, world.obj_base[obj].astype(np.float32))
-    for m in np.unique(mat):
-        i = np.flatnonzero(mat == m)
-        fn = _SHADERS.get(int(m), _plain)
-        out[i] = fn(world, p[i], n[i], a[i], b[i], col[i], par[i], obj[i], footprint[i])
+    out = np.empty((len(p), 3), np.float32)
+    color, base, param = _object_tables(world)
+    order = np.argsort(mat.astype(np.int8), kind="stable")  # one radix sort instead of a pass per material
+    sorted_mat = mat[order]
+    cuts = np.flatnonzero(np.r_[True, sorted_mat[1:] != sorted_mat[:-1], True])
+    for lo, hi in zip(cuts[:-1], cuts[1:]):
+        i = order[lo:hi]
+        o = obj[i]
+        pi, ni = p[i].astype(np.float32), n[i].astype(np.float32)
+        a, b = surface_coords(pi, ni, base[o])
+        fn = _SHADERS.get(int(sorted_mat[lo]), _plain)
+        out[i] = fn(world, pi, ni, a, b, color[o], param[o], o, footprint[i].astype(np.float32))
     return np.clip(out, 0.0, 1.0)
+
+
+def _object_tables(world) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """float32 copies of the world's object tables (colour [O, 3], foot height [O], parameters [O, 4]), cached."""
+    cached = getattr(world, "_tables32", None)
+    if cached is None:
+        cached = tuple(np.asarray(t, np.float32) for t in (world.obj_color, world.obj_base, world.obj_param))
+        world._tables32 = cached
+    return cached
 
 
 def _plain(world, p, n, a, b, col, par, obj, fp):
@@ -337,7 +348,7 @@ def indoor(world, p: np.ndarray, mat: np.ndarray) -> tuple[np.ndarray, np.ndarra
 def shade(world, albedo_rgb, p, n, mat) -> np.ndarray:
     """Radiance [N, 3]: albedo times (ambient + sun Lambert) outdoors, times periodic lamp light in tunnels."""
     n = n.astype(np.float32)
-    sun = np.clip(n @ world.sun.astype(np.float32), 0.0, None)
+    sun = np.clip(np.einsum("nj,j->n", n, world.sun.astype(np.float32)), 0.0, None)
     light = AMBIENT[None] * (0.8 + 0.2 * n[:, 2:3]) + SUN_COLOR[None] * sun[:, None]
     if world.has_tunnel:
         inside, s = indoor(world, p, mat)
@@ -356,11 +367,11 @@ def sky(world, dirs: np.ndarray) -> np.ndarray:
     cu, cv = dirs[:, 0] / up * 200.0, dirs[:, 1] / up * 200.0
     cloud = np.clip((noise(cu, cv, 12.0) * 0.6 + noise(cu + 500, cv, 45.0) * 0.6 - 0.55) * 3.0, 0, 1)
     col = _mix(col, _c([0.93, 0.93, 0.95]), cloud * np.clip(el * 8, 0, 1))
-    glow = np.clip(dirs @ world.sun, 0, 1) ** 64
+    glow = np.clip(np.einsum("nj,j->n", dirs, world.sun), 0, 1) ** 64
     return col + glow[:, None] * _c([0.5, 0.45, 0.3])
 
 
 def nir_albedo(rgb: np.ndarray, mat: np.ndarray) -> np.ndarray:
     """LiDAR (905 nm) albedo [N] from the visible albedo and the material."""
-    lum = rgb @ _c([0.3, 0.5, 0.2])
+    lum = np.einsum("nj,j->n", rgb, _c([0.3, 0.5, 0.2]))
     return np.clip(lum * NIR_SCALE[mat], 0.0, 1.0)

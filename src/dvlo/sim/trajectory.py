@@ -31,6 +31,13 @@ DS = 1.0  # m, arc-length step of the centreline samples
 BEHIND_M = 80.0  # m of road laid behind the start (the LiDAR sees all around)
 AHEAD_M = 200.0  # m of road laid beyond the last frame
 GRID_MARGIN_M = 80.0  # m around the road covered by the nearest-sample raster
+PLAN_BLOCK_S = 60.0  # s: the road is planned for whole blocks of driving time, so runs of up to 600 frames
+# with one seed share one world and their common frames are identical (a 3-frame test = the demo's first frames)
+
+
+def planned_duration(cfg: SimConfig) -> float:
+    """Driving time the road and traffic are laid out for: the sequence's duration rounded up to whole blocks."""
+    return float(np.ceil(cfg.frames / cfg.motion.rate_hz / PLAN_BLOCK_S) * PLAN_BLOCK_S)
 
 # Lanes each way and the road's outer parts per scene type (m): (lanes, parking/shoulder, sidewalk).
 CROSS_SECTION = {URBAN: (1, 2.3, 3.5), SUBURBAN: (1, 2.0, 2.0), HIGHWAY: (3, 3.0, 0.0), TUNNEL: (1, 1.5, 1.0)}
@@ -88,21 +95,27 @@ class Road:
 
     @cached_property
     def _grid(self) -> tuple[np.ndarray, float, np.ndarray]:
-        """Nearest centreline sample on a 1 m raster around the road: (origin [2], cell, index [NX, NY])."""
+        """Nearest centreline sample on a 1 m raster around the road: (origin [2], cell, index [NX, NY]); -1 marks
+        cells farther than GRID_MARGIN_M from the road (looked up exactly instead)."""
         cell = 1.0
         lo = self.xy.min(0) - GRID_MARGIN_M
         n = np.ceil((self.xy.max(0) + GRID_MARGIN_M - lo) / cell).astype(int) + 1
         gx, gy = np.meshgrid(lo[0] + cell * np.arange(n[0]), lo[1] + cell * np.arange(n[1]), indexing="ij")
-        _, k = self.tree.query(np.stack([gx.ravel(), gy.ravel()], 1))
+        _, k = self.tree.query(np.stack([gx.ravel(), gy.ravel()], 1), distance_upper_bound=GRID_MARGIN_M)
+        k = np.where(k >= len(self.s), -1, k)  # the tree returns len(s) for cells beyond the bound
         return lo, cell, k.reshape(gx.shape).astype(np.int32)
 
     def nearest(self, xy: np.ndarray) -> np.ndarray:
-        """Index of the nearest centreline sample [K] (raster lookup: exact to ~1 m, fast for per-pixel use)."""
+        """Index of the nearest centreline sample [K]: raster lookup near the road (exact to ~1 m), k-d tree beyond."""
         lo, cell, grid = self._grid
         ij = np.floor((xy - lo) / cell + 0.5).astype(np.int64)
         i = np.clip(ij[:, 0], 0, grid.shape[0] - 1)
         j = np.clip(ij[:, 1], 0, grid.shape[1] - 1)
-        return grid[i, j].astype(np.int64)
+        k = grid[i, j].astype(np.int64)
+        far = (k < 0) | (ij[:, 0] != i) | (ij[:, 1] != j)
+        if far.any():
+            k[far] = self.tree.query(xy[far])[1]
+        return k
 
     def local(self, xy: np.ndarray, exact: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Road coordinates of points: (sample index [K], arc length s [K], signed lateral offset d [K]).
@@ -225,8 +238,7 @@ def _speed_profile(rng: np.random.Generator, road: Road, kappa: np.ndarray, s0: 
 def generate_trajectory(cfg: SimConfig, seed_seq: np.random.SeedSequence) -> Trajectory:
     """Drive a kinematic bicycle along a procedurally generated road for `cfg.frames` frames."""
     rng = np.random.default_rng(seed_seq)
-    duration = cfg.frames / cfg.motion.rate_hz
-    length = BEHIND_M + cfg.motion.max_speed * duration + AHEAD_M
+    length = BEHIND_M + cfg.motion.max_speed * planned_duration(cfg) + AHEAD_M
     s = np.arange(0.0, length + DS, DS)
     segments = _segment_kinds(rng, length, cfg.world.preset, cfg.world.segment_m)
     kind = _kinds_at(segments, s)

@@ -18,12 +18,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from dvlo.sim.config import HIGHWAY, SUBURBAN, TUNNEL, URBAN, SimConfig
 from dvlo.sim.mesh import Material, Mesh, MeshBuilder
 from dvlo.sim.traffic import CAR, Traffic, car_poses, make_traffic
-from dvlo.sim.trajectory import Trajectory
+from dvlo.sim.trajectory import Trajectory, planned_duration
 
 TUNNEL_HEIGHT = 6.0  # m, ceiling above the road
 CURB_HEIGHT = 0.15  # m
@@ -113,7 +112,8 @@ def build_world(cfg: SimConfig, traj: Trajectory, seed_seq: np.random.SeedSequen
     placers = {URBAN: _urban, SUBURBAN: _suburban, HIGHWAY: _highway, TUNNEL: _tunnel}
     for a, b in zip(starts, ends):
         placers[int(kinds[a])](mb, rng, road, int(a), int(b), objs)
-    traffic = make_traffic(rng, road, traj.times[-1] + 1.0, cfg, lambda n, _: objs.new(n, "car"))
+    traffic = make_traffic(rng, road, max(traj.times[-1] + 1.0, planned_duration(cfg)), cfg,
+                           lambda n, _: objs.new(n, "car"))  # fmt: skip
     az, el = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(25, 60))
     sun = np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
     return World(mb.build(), np.concatenate(objs.color), np.concatenate(objs.base), np.concatenate(objs.param),
@@ -139,7 +139,6 @@ def _terrain(mb: MeshBuilder, road, cfg: SimConfig) -> None:
         X, Y = np.meshgrid(gx, gy, indexing="ij")  # [NX, NY]
         pts = np.stack([X.ravel(), Y.ravel()], 1)
         dist, _ = road.tree.query(pts, distance_upper_bound=reach + 1.5 * cell)
-        Z = _ground_height(road, pts).reshape(X.shape) - drop
         inside = np.isfinite(dist).reshape(X.shape)
         # A cell is kept when one corner is near the road; the coarse grid skips the fine grid's interior.
         keep = inside[:-1, :-1] | inside[1:, :-1] | inside[:-1, 1:] | inside[1:, 1:]
@@ -152,7 +151,8 @@ def _terrain(mb: MeshBuilder, road, cfg: SimConfig) -> None:
         v00, v10, v01, v11 = i * ny + j, (i + 1) * ny + j, i * ny + j + 1, (i + 1) * ny + j + 1
         faces = np.concatenate([np.stack([v00, v10, v11], 1), np.stack([v00, v11, v01], 1)])
         used, remap = np.unique(faces, return_inverse=True)
-        verts = np.stack([X.ravel()[used], Y.ravel()[used], Z.ravel()[used]], 1)
+        z = _ground_height(road, pts[used]) - drop  # heights only where the grid is used
+        verts = np.c_[pts[used], z]
         mb.add(verts, remap.reshape(-1, 3), Material.TERRAIN, 0)
 
 
