@@ -49,6 +49,18 @@ def synthetic_pairs(n_pairs: int, n_points: int, h: int = 376, w: int = 1241, se
     return out
 
 
+def cpu_name() -> str:
+    """platform.processor() is often empty on Linux: fall back to /proc/cpuinfo's model name."""
+    name = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return name or "?"
+
+
 def sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize()
@@ -137,7 +149,7 @@ def main() -> None:
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"scene-flow network timing: config {args.config} ({n_points} points), {source}, batch {args.batch}, "
           f"median of {args.iters}")
-    print(f"machine: {platform.machine()} {platform.processor() or '?'}, {os.cpu_count()} CPUs, torch "
+    print(f"machine: {platform.machine()} {cpu_name()}, {os.cpu_count()} CPUs, torch "
           f"{torch.__version__}, threads {torch.get_num_threads()}, device {device}"
           + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else "")
           + f", load average {load:.1f}")
@@ -146,8 +158,8 @@ def main() -> None:
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))
     for r in rows:
-        cells = [f"{r[c]:,}" if isinstance(r.get(c), int) else (f"{r[c]:.0f}" if c in r else "-") for c in cols]
-        cells[0] = r["fusion"]
+        cells = [r["fusion"]] + [f"{r[c]:,}" if isinstance(r.get(c), int) else (f"{r[c]:.0f}" if c in r else "-")
+                                 for c in cols[1:]]
         print("| " + " | ".join(cells) + " |")
     print("(ms per pair; train = forward + loss + backward + AdamW step; infer = predictor on one sample at full "
           "image size, including its FPS)")

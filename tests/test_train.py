@@ -96,3 +96,33 @@ def test_learning_rate_schedule():
     assert lr_at_epoch(cfg, 0) == 1e-3 and lr_at_epoch(cfg, 12) == 1e-3
     assert lr_at_epoch(cfg, 13) == pytest.approx(7e-4)
     assert lr_at_epoch(cfg, 300) == 1e-5  # 1e-3 · 0.7^23 < 1e-5: the floor
+
+
+@pytest.mark.slow
+def test_short_training_on_simulated_data_lowers_validation_t_rel(tmp_path_factory, one_thread):
+    """A few hundred pairs of reduced-resolution simulated highway driving: training must beat the untrained net.
+
+    Slow (about 3-5 minutes on 2 cores: the simulator and ~60 steps); run with `make test-slow`.
+    """
+    import dataclasses
+
+    from dvlo.sim import SimConfig
+    from dvlo.sim.config import CameraConfig, LidarConfig
+    from dvlo.sim.pipeline import simulate
+    from dvlo.train.config import TrainConfig
+    from dvlo.train.trainer import Trainer
+
+    root = tmp_path_factory.mktemp("tinysim")
+    for seq, seed, frames in (("00", 11, 60), ("01", 12, 70)):  # 70 frames at highway speed: > 100 m
+        cfg = SimConfig.for_preset("highway", seed=seed, frames=frames)
+        cfg = dataclasses.replace(cfg, lidar=LidarConfig(azimuth_steps=900), camera=CameraConfig(width=620, height=188))
+        simulate(root, [seq], cfg, progress=False)
+    cfg = TrainConfig(data=str(root), train=["00"], val=["01"], model="small", epochs=4, batch_size=4, workers=0,
+                      log_every_steps=5)
+    trainer = Trainer(cfg, tmp_path_factory.mktemp("run"), progress=False)
+    before = trainer.validate()["val_t_rel"]
+    result = trainer.fit()
+    after = trainer.validate()["val_t_rel"]
+    assert before is not None and after is not None
+    assert result["global_step"] == 4 * (60 // 4)
+    assert after < 0.7 * before, (before, after)

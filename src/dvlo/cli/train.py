@@ -46,6 +46,7 @@ def train_cmd(
     lr: float = typer.Option(1e-3, "--lr", help="Initial learning rate (paper: 1e-3)."),
     lr_step_epochs: int = typer.Option(13, "--lr-step-epochs", help="Decay x0.7 every this many epochs."),
     workers: int = typer.Option(2, "--workers", help="DataLoader worker processes."),
+    threads: int = typer.Option(None, "--threads", help="torch threads (default: torch's; 1 is fastest on 2 cores)."),
     seed: int = typer.Option(0, "--seed"),
     max_steps: int = typer.Option(None, "--max-steps", help="Stop (with a checkpoint) after this many steps."),
     max_minutes: float = typer.Option(None, "--max-minutes", help="Stop (with a checkpoint) after this long."),
@@ -70,12 +71,13 @@ def train_cmd(
     else:
         cfg = TrainConfig(
             data=str(data), train=parse_sequences(train), val=parse_sequences(val), model=config, epochs=epochs,
-            batch_size=batch_size, workers=workers, seed=seed, max_steps=max_steps, max_minutes=max_minutes,
+            batch_size=batch_size, workers=workers, threads=threads, seed=seed, max_steps=max_steps, max_minutes=max_minutes,
             checkpoint_every_steps=checkpoint_every, log_every_steps=log_every, augment=AugmentConfig(enabled=not no_augment),
             optim=OptimConfig(lr=lr, lr_step_epochs=lr_step_epochs),
         )
     if resume:  # a resumed run may get a new time or step budget
-        cfg = cfg.model_copy(update={"max_steps": max_steps, "max_minutes": max_minutes})
+        cfg = cfg.model_copy(update={"max_steps": max_steps, "max_minutes": max_minutes,
+                                     "threads": threads if threads is not None else cfg.threads})
     trainer = Trainer(cfg, out, resume=resume, device=device)
     result = trainer.fit()
     if trainer.dist.is_main:

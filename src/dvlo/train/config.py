@@ -29,6 +29,9 @@ class TrainConfig(BaseModel):
     epochs: int = 301
     batch_size: int = 8
     workers: int = 2  # DataLoader worker processes
+    # torch intra-op threads; None = torch's default. On a 2-core CPU with loader workers, 1 trains several times
+    # faster than 2 (measured: 3.5 vs 0.2-0.5 pairs/s, small config, while another job ran).
+    threads: int | None = None
     seed: int = 0
     augment: AugmentConfig = AugmentConfig()
     optim: OptimConfig = OptimConfig()

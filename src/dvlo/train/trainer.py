@@ -66,6 +66,8 @@ class Trainer:
         from dvlo.model import DVLO
 
         self.cfg, self.run_dir, self.progress = cfg, Path(run_dir), progress
+        if cfg.threads is not None:
+            torch.set_num_threads(cfg.threads)
         self.dist: DistInfo = init_distributed(device)
         self.device = device_for(device, self.dist)
         self.model_cfg = resolve_model_config(cfg.model)

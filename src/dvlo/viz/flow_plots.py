@@ -63,15 +63,16 @@ def plot_flow_pair(sample: FlowSample, pred: FlowPrediction, out: str | Path, ti
         ax.set_xlabel(xl)
         ax.set_ylabel(yl)
         ax.set_title(name)
-        if b == 1:
+        if b == 1:  # camera view: image orientation, y down
             ax.invert_yaxis()
-        ax.set_aspect("equal", adjustable="datalim")
+        else:
+            ax.set_aspect("equal", adjustable="datalim")
         ax.legend(loc="upper right", fontsize=8, markerscale=4)
     cax = fig.add_subplot(gs[0, 2])
     cax.axis("off")
-    fig.colorbar(sc, ax=cax, fraction=0.5, label="EPE3D of the moved source point (m)")
+    fig.colorbar(sc, ax=cax, fraction=0.12, location="left", label="EPE3D of the moved source point (m)")
     fmt = lambda v, f: "n/a" if v is None else f.format(v)  # noqa: E731
-    cax.text(0.0, 0.05, f"pair {sample.name}\nEPE3D {fmt(m['epe3d'], '{:.3f}')} m, ACC.05 "
+    cax.text(0.25, 0.05, f"pair {sample.name}\nEPE3D {fmt(m['epe3d'], '{:.3f}')} m, ACC.05 "
              f"{fmt(m['acc05'], '{:.1%}')}\nEPE2D {fmt(m['epe2d'], '{:.2f}')} px, ACC1px "
              f"{fmt(m['acc1px'], '{:.1%}')}", transform=cax.transAxes, fontsize=10, va="bottom")
 
