@@ -330,12 +330,15 @@ def test_val_sampling_is_fixed_with_seed_0_and_train_draws_differ(tmp_path):
         v, u = pixels_of(d.pc1)
         pools |= set((v * 8 + u).tolist())
     assert len(pools) <= 24
-    # A seeded train set repeats itself from a fresh start, and still varies call to call.
+    # A seeded train set draws from (seed, epoch, pair) only: the same draw in the same epoch (so a resumed run
+    # repeats the uninterrupted one), another draw in the next epoch.
     s1 = FlyingThings3DSubset(tmp_path, "train", cfg, seed=7)
     s2 = FlyingThings3DSubset(tmp_path, "train", cfg, seed=7)
-    first = [s1[0].pc1 for _ in range(2)]
-    np.testing.assert_array_equal(first[0], s2[0].pc1)
-    assert not np.array_equal(first[0], first[1])
+    first = s1[0].pc1
+    np.testing.assert_array_equal(first, s2[0].pc1)
+    np.testing.assert_array_equal(first, s1[0].pc1)
+    s1.sampler.epoch = 1
+    assert not np.array_equal(first, s1[0].pc1)
 
 
 def _pair_arrays(split_dir: Path, k: int):

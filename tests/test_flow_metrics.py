@@ -163,7 +163,7 @@ def test_cli_bad_input_is_a_clean_error_and_writes_nothing(run_cli, tmp_path):
     assert not out.exists()
 
     r = run_cli("flow", "evaluate", "--data", root, "--checkpoint", tmp_path / "ck.pt", "--out", out)
-    assert_clean_error(r, "ck.pt", "flow network is not built yet")
+    assert_clean_error(r, "ck.pt", "checkpoint not found")
     r = run_cli("flow", "evaluate", "--data", root, "--out", out)
     assert_clean_error(r, "--baseline zero")
     r = run_cli("flow", "evaluate", "--data", root, "--format", "sim", *args)

@@ -137,6 +137,7 @@ def train_cmd(
     epochs: int = typer.Option(600, "--epochs", help="Epochs (CamLiFlow: 600); the cosine schedule spans them."),
     batch_size: int = typer.Option(32, "--batch-size", help="Pairs per step (CamLiFlow: 32)."),
     workers: int = typer.Option(2, "--workers", help="DataLoader worker processes (FPS runs there)."),
+    threads: int = typer.Option(None, "--threads", help="torch threads (default: torch's; 1 is fastest on 2 cores)."),
     seed: int = typer.Option(0, "--seed"),
     val_limit: int = typer.Option(200, "--val-limit", help="Validate on the first N validation pairs."),
     max_steps: int = typer.Option(None, "--max-steps", help="Stop (with a checkpoint) after this many steps."),
@@ -151,6 +152,11 @@ def train_cmd(
 
     from dvlo.flow.config import FlowNetConfig
     from dvlo.flow.train import AugmentConfig, FlowTrainConfig, FlowTrainer, resolve_flow_config
+
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
 
     if resume:
         saved = out / "config.json"

@@ -1,4 +1,6 @@
-"""Scene flow (spec scene-flow.md): data, the sample contract and the metrics. The network comes later (issue 7)."""
+"""Scene flow (spec scene-flow.md): data, the sample contract and the metrics here; the network is
+`dvlo.flow.network.SceneFlowNet` (config `dvlo.flow.config.FlowNetConfig`, trainer `dvlo.flow.train`), imported on
+demand so that the data side does not load it."""
 
 from dvlo.flow.evaluate import ZeroFlowPredictor, evaluate_flow, open_flow_dataset, write_metrics_json
 from dvlo.flow.io import read_flo, read_flow, read_occlusion_png, read_pfm, write_flo, write_occlusion_png, write_pfm

@@ -13,8 +13,6 @@ validation keeps a fixed 8192 chosen with seed 0.
 
 from __future__ import annotations
 
-import itertools
-import sys
 from dataclasses import dataclass, fields
 from typing import Literal, Protocol
 
@@ -92,8 +90,9 @@ class PointSampler:
     - mode "val": a fresh `default_rng(val_seed)` per pair: pc1's 8192 then pc2's 8192. The same every time.
     - mode "train": the pair's pool (32768 of the valid points, from `default_rng([store_seed, index])`, fixed like
       a stored file) then 8192 drawn from it with a new generator per call. With `seed=None` that generator takes
-      fresh OS entropy. With an int seed it is `default_rng([seed, index, torch.initial_seed(), call])`: the
-      DataLoader gives every worker a new torch seed each epoch, so workers never repeat each other's draws.
+      fresh OS entropy. With an int seed it is `default_rng([seed, epoch, index])`, set the epoch with `.epoch`:
+      the draws then depend only on (seed, epoch, pair), never on the worker layout, so a resumed run repeats
+      the uninterrupted one exactly.
     """
 
     def __init__(self, config: SamplingConfig, mode: SamplingMode, seed: int | None = None):
@@ -102,14 +101,12 @@ class PointSampler:
         self.config = config
         self.mode = mode
         self.seed = seed
-        self._calls = itertools.count()
+        self.epoch = 0  # set by the trainer each epoch
 
     def _draw_rng(self, index: int) -> np.random.Generator:
         if self.seed is None:
             return np.random.default_rng()
-        torch = sys.modules.get("torch")  # only consulted if the caller already runs torch (a DataLoader)
-        torch_seed = int(torch.initial_seed()) if torch is not None else 0
-        return np.random.default_rng([self.seed, index, torch_seed, next(self._calls)])
+        return np.random.default_rng([self.seed, self.epoch, index])
 
     def choose(self, index: int, valid1: np.ndarray, valid2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Indices into the candidate lists: `valid1` [V1] and `valid2` [V2] (both non-empty) -> [n], [n]."""

@@ -168,7 +168,18 @@ class AugmentedFlowDataset:
     resumed run augments exactly as the uninterrupted one."""
 
     def __init__(self, dataset, cfg: AugmentConfig, seed: int) -> None:
-        self.dataset, self.cfg, self.seed, self.epoch = dataset, cfg, seed, 0
+        self.dataset, self.cfg, self.seed, self._epoch = dataset, cfg, seed, 0
+
+    @property
+    def epoch(self) -> int:
+        return self._epoch
+
+    @epoch.setter
+    def epoch(self, epoch: int) -> None:
+        # The point draws of the wrapped dataset follow the epoch too (PointSampler), for an exact resume.
+        self._epoch = epoch
+        if hasattr(self.dataset, "sampler"):
+            self.dataset.sampler.epoch = epoch
 
     def __len__(self) -> int:
         return len(self.dataset)
@@ -177,7 +188,7 @@ class AugmentedFlowDataset:
         s = self.dataset[i]
         if not self.cfg.enabled:
             return s
-        rng = np.random.default_rng([self.seed, self.epoch, i])
+        rng = np.random.default_rng([self.seed, self._epoch, i])
         im1, im2 = _jitter([s.image1, s.image2], self.cfg, rng)
         s = replace(s, image1=im1, image2=im2)
         return flip_sample(s, bool(rng.random() < self.cfg.hflip), bool(rng.random() < self.cfg.vflip))
