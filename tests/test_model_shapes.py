@@ -65,7 +65,8 @@ def test_small_preset_batch_of_different_sizes(drive):
     src = batch_frames([s1, s0], [i1, i0], drive.calib, cfg)
     tgt = batch_frames([s0, s1[:1000]], [i0, i1], drive.calib, cfg)
     assert src.points.shape == (2, len(s0), 3) and src.valid.sum(1).tolist() == [len(s1), len(s0)]
-    assert src.image_hw.tolist() == [[150, 500], [192, 648]]  # visible size; the rest is padding / cropped
+    # Visible size after the small preset's 0.5 resize (375x1242 -> 188x621); the rest is padding.
+    assert src.image_hw.tolist() == [[75, 250], [188, 621]]
     with torch.no_grad():
         f1 = model.encode(src)
         check_levels(f1, 2, cfg.level_hw, (8, 16, 32, 64))

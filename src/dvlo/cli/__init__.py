@@ -12,6 +12,8 @@ from dvlo.errors import DvloInputError
 
 # Subcommands: importing a module registers its commands on `app`.
 from dvlo.cli import inspect as _inspect  # noqa: E402,F401
+from dvlo.cli import benchmark as _benchmark  # noqa: E402,F401
+from dvlo.cli import viz as _viz  # noqa: E402,F401
 from dvlo.cli import simulate as _simulate  # noqa: E402,F401
 from dvlo.cli import flow as _flow  # noqa: E402,F401
 from dvlo.cli import evaluate as _evaluate  # noqa: E402,F401

@@ -28,6 +28,8 @@ class DVLOConfig(BaseModel):
     fov_down_deg: float = -24.8  # ... and bottom
     row_mode: Literal["fixed", "literal"] = "fixed"  # §1: "fixed" v = H−1−floor(..) lines up the grids; "literal"
     max_radius_xy: float | None = 30.0  # §1: points with sqrt(x²+y²) above this are dropped, in every forward
+    image_scale: float = 1.0  # images are resized by this factor before padding (P2 scaled to match); the
+    # small preset uses 0.5 so that a 376×1241 KITTI frame fits 192×648 whole instead of being cropped
     image_hw: Pair = (384, 1296)  # padded image size (bottom/right). Paper text says 384×1280, but that gives a
     # 64×214 l0 map that the 8×8 region fold does not divide; the public code's 384×1296 does (§3)
     fusion_box: tuple[float, float, float, float, float, float] | None = (-40.0, 40.0, -1.0, 3.0, 0.0, 70.4)
@@ -92,6 +94,8 @@ class DVLOConfig(BaseModel):
         for name in ("cv_attn_mlp", "coarse_mlp", "mask_mlp", "upconv_mlp2"):
             if getattr(self, name)[-1] != emb:
                 raise ValueError(f"{name} must end in the embedding width {emb}")
+        if not 0 < self.image_scale <= 1:
+            raise ValueError("image_scale must be in (0, 1]")
         if min(self.grid_hw) < 1 or min(self.image_hw) < 1:
             raise ValueError("grid_hw and image_hw must be positive")
         return self
@@ -136,7 +140,8 @@ class DVLOConfig(BaseModel):
     def small(cls, **changes: Any) -> "DVLOConfig":
         """A CPU-trainable preset: half the grid and image resolution, half the channels, fewer neighbours.
 
-        - grid 32×900 (every second beam and azimuth bin), image 192×648 (image maps 32×108 … 4×14);
+        - grid 32×900 (every second beam and azimuth bin), images halved (376×1241 -> 188×620) and padded to
+          192×648 (image maps 32×108 … 4×14);
         - channels 8/16/32/64 per level with two-layer point MLPs, 32-wide cost/embedding MLPs (pose head 128);
         - K halved (16/16/8/8, cost volume 16 first, 4 refine) and windows narrowed in proportion to the coarser
           azimuth bins; radii doubled at l0/l1 because neighbouring points are about twice as far apart.
@@ -145,6 +150,7 @@ class DVLOConfig(BaseModel):
         """
         base: dict[str, Any] = dict(
             grid_hw=(32, 900),
+            image_scale=0.5,
             image_hw=(192, 648),
             point_windows=((5, 9), (5, 9), (3, 7), (3, 7)),
             point_k=(16, 16, 8, 8),

@@ -2,9 +2,9 @@
 
 `batch_frames` turns a list of scans (any N each), images (any size) and calibrations into one `FrameBatch`:
 - scans are zero-padded to the largest N with a valid mask (padding is only a batching device: no cap on N);
-- images are ImageNet-normalised and zero-padded bottom/right to `config.image_hw` (an image larger than that is
-  cropped bottom/right: the top-left origin, and so the calibration, is unchanged; points beyond the crop are not
-  fusable);
+- images are resized by `config.image_scale` (P2 scaled to match, see `scaled_projection`), ImageNet-normalised and
+  zero-padded bottom/right to `config.image_hw` (an image still larger than that is cropped bottom/right: the
+  top-left origin, and so the calibration, is unchanged; points beyond the crop are not fusable);
 - each sample keeps its own P2 and Tr.
 Building the batch loops over samples once (collation); everything after it is batched tensor code.
 
@@ -70,6 +70,26 @@ def normalise_image(image: np.ndarray | Tensor) -> Tensor:
     return (x - mean) / std
 
 
+def scaled_projection(P: np.ndarray, scale: float) -> np.ndarray:
+    """P2 for an image resized by `scale` (align_corners=False, pixel k centred at coordinate k):
+    u_new = s·u + (s − 1)/2, and likewise v, so rows 0 and 1 become s·row + (s − 1)/2 · row 2."""
+    P = np.asarray(P, dtype=np.float64)
+    if scale == 1.0:
+        return P
+    out = P.copy()
+    out[:2] = scale * P[:2] + 0.5 * (scale - 1.0) * P[2:3]
+    return out
+
+
+def resize_image(x: Tensor, scale: float) -> Tensor:
+    """[3, H, W] -> [3, round(s·H), round(s·W)], antialiased bilinear (align_corners=False)."""
+    if scale == 1.0:
+        return x
+    h, w = round(x.shape[1] * scale), round(x.shape[2] * scale)
+    return torch.nn.functional.interpolate(x[None], size=(h, w), mode="bilinear", align_corners=False,
+                                           antialias=True)[0]
+
+
 def batch_frames(
     scans: Sequence[np.ndarray | Tensor],
     images: Sequence[np.ndarray | Tensor] | None,
@@ -87,7 +107,8 @@ def batch_frames(
     lengths = torch.tensor([len(s) for s in scans])
     valid = torch.arange(points.shape[1])[None] < lengths[:, None]  # [B, N]
     calibs = [calibs] * B if isinstance(calibs, Calib) else list(calibs)
-    P2 = torch.as_tensor(np.stack([c.P2 for c in calibs]), dtype=torch.float32)  # [B, 3, 4]
+    s = config.image_scale
+    P2 = torch.as_tensor(np.stack([scaled_projection(c.P2, s) for c in calibs]), dtype=torch.float32)  # [B, 3, 4]
     Tr = torch.as_tensor(np.stack([c.Tr for c in calibs]), dtype=torch.float32)  # [B, 4, 4]
     Hp, Wp = config.image_hw
     image = None
@@ -97,7 +118,7 @@ def batch_frames(
         if images is None:  # no camera: an empty image, so no point is fusable (F_L is zero everywhere)
             hw.zero_()
         for b, im in enumerate([] if images is None else images):
-            x = normalise_image(im)[:, :Hp, :Wp]  # [3, h, w], cropped if larger than the padded size
+            x = resize_image(normalise_image(im), s)[:, :Hp, :Wp]  # [3, h, w], cropped if still larger
             image[b, :, : x.shape[1], : x.shape[2]] = x
             hw[b, 0], hw[b, 1] = x.shape[1], x.shape[2]
     aug_t = None if aug is None else torch.as_tensor(np.asarray(aug), dtype=torch.float32)

@@ -1,0 +1,85 @@
+"""Odometry accuracy and speed of a DVLO checkpoint beside KISS-ICP, on held-out sequences (issue 5's table).
+
+    .venv/bin/python benchmarks/odometry.py --data /work/data/simtest --sequences 21,22,23,24 \
+        [--checkpoint src/dvlo/assets/dvlo.pt] [--raw] [--out out/bench-odometry]
+
+For every sequence it streams all frames through `Odometry.step` and through KISS-ICP, evaluates both with the
+KITTI devkit metric (t_rel, r_rel; "-" where a path is shorter than 100 m), ATE (SE(3)-aligned) and the median
+ms per frame, and prints one markdown table with the machine and thread count. `--raw` adds the five real
+frames of ../shared/data/kitti-raw-mini after convert-raw (too short for t_rel: ATE and RPE only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import tempfile
+from pathlib import Path
+
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+RAW_DATE = REPO.parent / "shared" / "data" / "kitti-raw-mini" / "2011_09_26"
+
+
+def cpu_name() -> str:
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return platform.processor() or "unknown CPU"
+
+
+def main() -> None:
+    from dvlo.checkpoint import shipped_checkpoint
+    from dvlo.data.kitti import KittiOdometrySequence
+    from dvlo.metrics.report import evaluate_trajectories
+    from dvlo.pipeline import make_odometry, run_sequence, write_run
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path)
+    ap.add_argument("--sequences", default="")
+    ap.add_argument("--checkpoint", type=Path, default=None)
+    ap.add_argument("--raw", action="store_true", help="also the real KITTI raw frames (after convert-raw)")
+    ap.add_argument("--out", type=Path, default=Path("out/bench-odometry"))
+    ap.add_argument("--device", default="cpu")
+    args = ap.parse_args()
+    checkpoint = args.checkpoint or shipped_checkpoint()
+
+    seqs = [KittiOdometrySequence(args.data, s) for s in filter(None, args.sequences.split(","))]
+    if args.raw:
+        from dvlo.cli import main as dvlo_main
+
+        raw_root = Path(tempfile.mkdtemp(prefix="dvlo-raw-"))
+        try:
+            dvlo_main(["convert-raw", str(RAW_DATE), "2011_09_26_drive_0013_sync", str(raw_root), "--sequence",
+                       "raw0013"])
+        except SystemExit as e:
+            if e.code:
+                raise
+        seqs.append(KittiOdometrySequence(raw_root, "raw0013"))
+
+    rows = []
+    for seq in seqs:
+        for method in ("dvlo", "kiss-icp"):
+            odo = make_odometry(method, seq.calib, checkpoint, args.device)
+            run = run_sequence(seq, odo, method, args.device)
+            write_run(run, args.out / method)
+            m = evaluate_trajectories({seq.name: (seq.poses, run.poses_cam0)}, args.out / method / seq.name,
+                                      label=method)["sequences"][seq.name]
+            rows.append((seq.name, method, len(seq), m, run.timing()))
+
+    def cell(v, fmt):
+        return "-" if v is None else format(v, fmt)
+
+    print(f"\nmachine: {cpu_name()}, {torch.get_num_threads()} torch threads, device {args.device}; "
+          f"checkpoint {checkpoint}\n")
+    print("| sequence | method | frames | path m | t_rel % | r_rel °/100m | ATE m | RPE m (median) | ms/frame median |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, method, n, m, t in rows:
+        print(f"| {name} | {method} | {n} | {m['path_length']:.0f} | {cell(m['t_rel'], '.2f')} | "
+              f"{cell(m['r_rel'], '.2f')} | {m['ate_rmse']:.3f} | {m['rpe_trans_median']:.3f} | "
+              f"{t['ms_per_frame_median']:.1f} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,50 @@
+"""`dvlo viz`: figures of the model's internals. `dvlo viz clusters` draws the paper's fig. 7."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from dvlo.cli.app import app
+from dvlo.errors import DvloInputError
+
+viz_app = typer.Typer(help="Figures of the model's internals (paper fig. 7).", no_args_is_help=True,
+                      rich_markup_mode=None)
+app.add_typer(viz_app, name="viz")
+
+
+@viz_app.command(
+    "clusters",
+    epilog="Example:  dvlo viz clusters --data /work/data/simtest --sequence 21 --frame 100 --out clusters.png",
+)
+def clusters_cmd(
+    data: Path = typer.Option(..., "--data", metavar="ROOT", help="KITTI odometry root."),
+    sequence: str = typer.Option(..., "--sequence", help="Sequence, e.g. 21."),
+    frame: int = typer.Option(0, "--frame", min=0, help="Frame index."),
+    checkpoint: Path = typer.Option(None, "--checkpoint", help="DVLO checkpoint (default: the shipped one)."),
+    level: int = typer.Option(0, "--level", min=0, help="Pyramid level l0..l3 of the Local Fuser."),
+    out: Path = typer.Option(..., "--out", metavar="PNG", help="Output PNG."),
+) -> None:
+    """The image with the projected cluster centres (fusable LiDAR points) marked and the pixels the clustering
+    Local Fuser assigns to a few well-separated centres coloured; other assigned pixels are faintly tinted
+    (paper fig. 7)."""
+    from dvlo.checkpoint import load_checkpoint, shipped_checkpoint
+    from dvlo.data.kitti import KittiOdometrySequence
+    from dvlo.viz.clusters import cluster_assignment, plot_clusters
+
+    if out.exists() and out.is_dir():
+        raise DvloInputError(out, "--out is a folder; give a PNG file name")
+    seq = KittiOdometrySequence(data, sequence)
+    if frame >= len(seq):
+        raise DvloInputError(seq.dir, f"--frame {frame} is out of range: the sequence has {len(seq)} frames")
+    model, _ = load_checkpoint(checkpoint if checkpoint is not None else shipped_checkpoint())
+    view = cluster_assignment(model, seq.scan(frame), seq.image(frame), seq.calib, level)
+    title = (f"Sequence {sequence} frame {frame}, level {level}: {len(view.centres_flat)} centres, "
+             f"{len(view.highlighted)} clusters coloured")
+    full_h, full_w = seq.image(frame).shape[:2]
+    if view.image.shape[:2] != (full_h, full_w):  # batch_frames crops to config.image_hw: say what the model saw
+        vis_h, vis_w = view.image.shape[:2]
+        title += f"\n(the model sees the top-left {vis_h}×{vis_w} of the {full_h}×{full_w} image)"
+    plot_clusters(out, view, title=title)
+    typer.echo(f"wrote {out}")
