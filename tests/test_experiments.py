@@ -251,5 +251,5 @@ def test_ablation_configs_on_disk_match_and_commands_share_the_schedule():
     assert ablations.ablation_config("fused") == DVLOConfig.small()
     cmds = ablations.train_commands()
     for name, cmd in cmds.items():
-        assert cmd.startswith("dvlo train --data /work/data/sim --train 00-06,08-10 --val 07 --batch-size 8 --seed 0")
+        assert cmd.startswith("dvlo train --data data/sim --train 00-06,08-10 --val 07 --batch-size 8 --seed 0")
         assert f"--config configs/ablations/{name}.json --out runs/ablations/{name}" in cmd

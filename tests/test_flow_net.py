@@ -16,13 +16,7 @@ from dvlo.flow.sample import FlowSample
 H, W, N = 64, 192, 512
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One intra-op thread: on a busy 2-core machine OpenMP's spinning threads make small convs ~100x slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def synthetic_sample(seed: int = 0, h: int = H, w: int = W, n: int = N, name: str = "syn") -> FlowSample:

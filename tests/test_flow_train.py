@@ -18,13 +18,7 @@ from dvlo.flow.network import SceneFlowNet
 from dvlo.flow.train import (AugmentConfig, FlowOptimConfig, FlowTrainConfig, FlowTrainer, flip_sample, lr_at)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One intra-op thread: on a busy 2-core machine OpenMP's spinning threads make small convs ~100x slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def micro(**kw) -> FlowNetConfig:

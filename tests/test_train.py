@@ -102,10 +102,11 @@ def test_learning_rate_schedule():
 def test_short_training_on_simulated_data_lowers_validation_t_rel(tmp_path_factory, one_thread):
     """A few hundred pairs of reduced-resolution simulated highway driving: training must beat the untrained net.
 
-    Slow (about 3-5 minutes on 2 cores: the simulator and ~60 steps); run with `make test-slow`.
+    Slow (about 3-5 minutes on 2 cores: the simulator and 90 steps); run with `make test-slow`.
     """
     import dataclasses
 
+    from dvlo.data.pairs import AugmentConfig
     from dvlo.sim import SimConfig
     from dvlo.sim.config import CameraConfig, LidarConfig
     from dvlo.sim.pipeline import simulate
@@ -117,12 +118,14 @@ def test_short_training_on_simulated_data_lowers_validation_t_rel(tmp_path_facto
         cfg = SimConfig.for_preset("highway", seed=seed, frames=frames)
         cfg = dataclasses.replace(cfg, lidar=LidarConfig(azimuth_steps=900), camera=CameraConfig(width=620, height=188))
         simulate(root, [seq], cfg, progress=False)
-    cfg = TrainConfig(data=str(root), train=["00"], val=["01"], model="small", epochs=4, batch_size=4, workers=0,
-                      log_every_steps=5)
+    # No augmentation: a few dozen steps cannot learn to see through the random ±1 m / ±4.5° rigid jitter, but
+    # they can learn the sequence's own motion, which is what this test asks.
+    cfg = TrainConfig(data=str(root), train=["00"], val=["01"], model="small", epochs=6, batch_size=4, workers=0,
+                      log_every_steps=5, augment=AugmentConfig(enabled=False))
     trainer = Trainer(cfg, tmp_path_factory.mktemp("run"), progress=False)
     before = trainer.validate()["val_t_rel"]
     result = trainer.fit()
     after = trainer.validate()["val_t_rel"]
     assert before is not None and after is not None
-    assert result["global_step"] == 4 * (60 // 4)
+    assert result["global_step"] == 6 * (60 // 4)
     assert after < 0.7 * before, (before, after)

@@ -23,13 +23,19 @@ VERSION = 1
 SHIPPED = Path(__file__).resolve().parent / "assets" / "dvlo.pt"  # package data (pyproject: dvlo = ["assets/*"])
 
 
-def save_checkpoint(path: str | Path, model: DVLO, extra: dict[str, Any] | None = None) -> Path:
-    """Write weights, config and version atomically (nothing half-written on failure). `extra`: plain values only
-    (epoch, step, metrics), since loading accepts only tensors and primitive containers."""
+# Every checkpoint kind of the project (odometry here, scene flow in dvlo.flow.predictor): a format tag, so one
+# kind is never loaded as another, a version, the config and the weights.
+KINDS = {FORMAT: ("DVLO", "an odometry checkpoint"), "dvlo-flow-checkpoint": ("flow", "a scene-flow checkpoint")}
+
+
+def write_payload(path: str | Path, fmt: str, version: int, model: torch.nn.Module,
+                  extra: dict[str, Any] | None = None) -> Path:
+    """Weights, `model.config` and version, atomically (nothing half-written on failure). `extra`: plain values
+    only (epoch, step, metrics), since loading accepts only tensors and primitive containers."""
     path = Path(path)
     payload = {
-        "format": FORMAT,
-        "version": VERSION,
+        "format": fmt,
+        "version": version,
         "dvlo_version": __version__,
         "config": model.config.to_dict(),
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
@@ -41,23 +47,36 @@ def save_checkpoint(path: str | Path, model: DVLO, extra: dict[str, Any] | None 
     return path
 
 
-def read_checkpoint(path: str | Path) -> dict[str, Any]:
-    """The raw checkpoint dict, validated for format and version."""
+def read_payload(path: str | Path, fmt: str, version: int) -> dict[str, Any]:
+    """The raw checkpoint dict of kind `fmt`, validated for format and version; `DvloInputError` otherwise."""
     path = Path(path)
+    kind = KINDS[fmt][0] if fmt in KINDS else fmt
     if not path.is_file():
         raise DvloInputError(path, "checkpoint not found")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises many types for a corrupt or foreign file
-        raise DvloInputError(path, f"not a readable DVLO checkpoint ({e.__class__.__name__})") from None
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise DvloInputError(path, "not a DVLO checkpoint (no 'format: dvlo-checkpoint' entry)")
-    if payload.get("version") != VERSION:
-        raise DvloInputError(path, f"checkpoint format version {payload.get('version')} is not {VERSION}")
+        raise DvloInputError(path, f"not a readable {kind} checkpoint ({e.__class__.__name__})") from None
+    found = payload.get("format") if isinstance(payload, dict) else None
+    if found != fmt:
+        other = f"{KINDS[found][1]}, " if found in KINDS else ""
+        raise DvloInputError(path, f"{other}not a {kind} checkpoint (no 'format: {fmt}' entry)")
+    if payload.get("version") != version:
+        raise DvloInputError(path, f"{kind} checkpoint format version {payload.get('version')} is not {version}")
     for key in ("config", "state_dict"):
         if not isinstance(payload.get(key), dict):
             raise DvloInputError(path, f"checkpoint has no {key}")
     return payload
+
+
+def save_checkpoint(path: str | Path, model: DVLO, extra: dict[str, Any] | None = None) -> Path:
+    """Write a DVLO checkpoint (weights, config, version) atomically."""
+    return write_payload(path, FORMAT, VERSION, model, extra)
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """The raw checkpoint dict, validated for format and version."""
+    return read_payload(path, FORMAT, VERSION)
 
 
 def _config_diff(a: DVLOConfig, b: DVLOConfig) -> list[str]:

@@ -13,7 +13,7 @@ from dvlo.errors import DvloInputError
 @app.command(
     "benchmark",
     epilog=(
-        "Example:  dvlo benchmark --data /work/data/simtest --sequences 21-24 "
+        "Example:  dvlo benchmark --data data/simtest --sequences 21-24 "
         "--variant fused=runs/ablations/fused/best.pt --variant lidar-only=runs/ablations/lidar-only/best.pt "
         "--variant kiss-icp --degrade none,camera-black,lidar-16 --out runs/benchmark"
     ),

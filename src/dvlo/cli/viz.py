@@ -16,7 +16,7 @@ app.add_typer(viz_app, name="viz")
 
 @viz_app.command(
     "clusters",
-    epilog="Example:  dvlo viz clusters --data /work/data/simtest --sequence 21 --frame 100 --out clusters.png",
+    epilog="Example:  dvlo viz clusters --data data/simtest --sequence 21 --frame 100 --out clusters.png",
 )
 def clusters_cmd(
     data: Path = typer.Option(..., "--data", metavar="ROOT", help="KITTI odometry root."),

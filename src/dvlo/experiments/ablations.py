@@ -27,7 +27,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
 }
 
 # The shipped model's training run (data, split, schedule, seed); only --config and --out change per variant.
-TRAIN_DATA = "/work/data/sim"
+TRAIN_DATA = "data/sim"
 TRAIN_ARGS = ("--train", "00-06,08-10", "--val", "07", "--batch-size", "8", "--seed", "0")
 CONFIG_DIR = Path("configs/ablations")  # relative to the repository root
 

@@ -2,7 +2,7 @@
 sensor degradation asked for), evaluated as the KITTI devkit does, written as markdown tables, PNGs and one JSON.
 
     variants = load_variants({"fused": "runs/ablations/fused/best.pt", "kiss-icp": "kiss-icp"})
-    result = run_benchmark("/work/data/simtest", ["21", "22"], variants, degradations=["none", "lidar-16"])
+    result = run_benchmark("data/simtest", ["21", "22"], variants, degradations=["none", "lidar-16"])
     write_outputs(result, "runs/benchmark")
 
 Tables (docs/experiments.md): table 1 (accuracy per sequence), table 5 (Local/Global Fuser ablation; rows are the

@@ -13,9 +13,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from dvlo import __version__
+from dvlo.checkpoint import read_payload, write_payload
 from dvlo.errors import DvloInputError
-from dvlo.fileio import atomic_path
 from dvlo.flow.config import FlowNetConfig
 from dvlo.flow.network import FlowCollate, SceneFlowNet
 from dvlo.flow.sample import FlowPrediction, FlowSample
@@ -26,29 +25,13 @@ VERSION = 1
 
 def save_flow_checkpoint(path: str | Path, model: SceneFlowNet, extra: dict[str, Any] | None = None) -> Path:
     """Weights + config + version, atomically. `extra`: plain values only (epoch, step, metrics)."""
-    path = Path(path)
-    payload = {"format": FORMAT, "version": VERSION, "dvlo_version": __version__, "config": model.config.to_dict(),
-               "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()}, "extra": dict(extra or {})}
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
-    return path
+    return write_payload(path, FORMAT, VERSION, model, extra)
 
 
 def load_flow_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[SceneFlowNet, dict]:
     """The network (eval mode, on `device`) and the checkpoint's `extra`; DvloInputError for anything else."""
     path = Path(path)
-    if not path.is_file():
-        raise DvloInputError(path, "checkpoint not found")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises many types for a corrupt or foreign file
-        raise DvloInputError(path, f"not a readable flow checkpoint ({e.__class__.__name__})") from None
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        kind = "an odometry checkpoint, not a scene-flow one" if isinstance(payload, dict) and \
-            payload.get("format") == "dvlo-checkpoint" else "not a dvlo scene-flow checkpoint"
-        raise DvloInputError(path, f"{kind} (no 'format: {FORMAT}' entry)")
-    if payload.get("version") != VERSION:
-        raise DvloInputError(path, f"flow checkpoint format version {payload.get('version')} is not {VERSION}")
+    payload = read_payload(path, FORMAT, VERSION)
     try:
         cfg = FlowNetConfig.from_dict(payload["config"])
     except (ValueError, TypeError, KeyError) as e:

@@ -34,6 +34,7 @@ from dvlo.flow.config import PRESETS, FlowNetConfig
 from dvlo.flow.loss import finite_or_raise, flow_loss
 from dvlo.flow.network import FlowCollate, SceneFlowNet
 from dvlo.flow.sample import FlowSample
+from dvlo.train.config import resolve_config
 from dvlo.train.logger import RunLogger
 from dvlo.train.sampler import EpochSampler
 from dvlo.train.state import load_state, rng_state, save_state, set_rng_state
@@ -90,15 +91,7 @@ class FlowTrainConfig(BaseModel):
 
 def resolve_flow_config(spec: str) -> FlowNetConfig:
     """`paper`, `small`, or a JSON file of FlowNetConfig fields."""
-    if spec in PRESETS:
-        return PRESETS[spec]()
-    path = Path(spec)
-    if not path.is_file():
-        raise DvloInputError(path, f"not a preset ({', '.join(PRESETS)}) and no such config file")
-    try:
-        return FlowNetConfig.from_json(path.read_text())
-    except ValueError as e:
-        raise DvloInputError(path, f"invalid flow network config: {str(e).splitlines()[0]}") from None
+    return resolve_config(spec, PRESETS, FlowNetConfig.from_json, "flow network")
 
 
 def lr_factor(cfg: FlowOptimConfig, progress_epochs: float, total_epochs: int) -> float:

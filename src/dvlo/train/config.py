@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any, Callable
+
 from pydantic import BaseModel, Field
+
+from dvlo.errors import DvloInputError
 
 from dvlo.data.pairs import AugmentConfig
 
@@ -40,3 +45,17 @@ class TrainConfig(BaseModel):
     checkpoint_every_steps: int | None = None  # also save mid-epoch, so a killed run resumes near where it was
     val_every_epochs: int = 1
     log_every_steps: int = 10
+
+
+def resolve_config(spec: str, presets: dict[str, Callable[[], Any]], from_json: Callable[[str], Any], what: str):
+    """A preset name (`paper`, `small`, ...) or a JSON file of config fields -> the config; `what` names it in
+    errors. Shared by the odometry and the scene-flow trainers."""
+    if spec in presets:
+        return presets[spec]()
+    path = Path(spec)
+    if not path.is_file():
+        raise DvloInputError(path, f"not a preset ({', '.join(presets)}) and no such config file")
+    try:
+        return from_json(path.read_text())
+    except ValueError as e:
+        raise DvloInputError(path, f"invalid {what} config: {str(e).splitlines()[0]}") from None

@@ -25,7 +25,7 @@ from dvlo.data.kitti import KittiOdometrySequence
 from dvlo.data.pairs import OdometryPairs, PairSample
 from dvlo.errors import DvloInputError
 from dvlo.fileio import write_text_atomic
-from dvlo.train.config import TrainConfig
+from dvlo.train.config import TrainConfig, resolve_config
 from dvlo.train.distributed import DistInfo, barrier, device_for, init_distributed, shutdown
 from dvlo.train.logger import RunLogger
 from dvlo.train.sampler import EpochSampler
@@ -39,15 +39,7 @@ def resolve_model_config(spec: str):
     """`paper`, `small`, or a JSON file of DVLOConfig fields."""
     from dvlo.model.config import PRESETS, DVLOConfig
 
-    if spec in PRESETS:
-        return PRESETS[spec]()
-    path = Path(spec)
-    if not path.is_file():
-        raise DvloInputError(path, f"not a preset ({', '.join(PRESETS)}) and no such config file")
-    try:
-        return DVLOConfig.from_json(path.read_text())
-    except ValueError as e:
-        raise DvloInputError(path, f"invalid model config: {str(e).splitlines()[0]}") from None
+    return resolve_config(spec, PRESETS, DVLOConfig.from_json, "model")
 
 
 def lr_at_epoch(cfg: TrainConfig, epoch: int) -> float:
