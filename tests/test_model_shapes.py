@@ -3,7 +3,6 @@ KITTI frames; batches with different N and image sizes; CPU vs CUDA agreement wh
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 from conftest import RAW_DATE, RAW_DRIVE

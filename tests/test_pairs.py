@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from dvlo.data.calib import Calib
 from dvlo.data.pairs import AugmentConfig, OdometryPairs, sample_augmentation, transform
 from test_kitti_io import CALIB
 

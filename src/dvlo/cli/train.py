@@ -35,7 +35,8 @@ def parse_sequences(text: str) -> list[str]:
     ),
 )
 def train_cmd(
-    data: Path = typer.Option(..., "--data", help="KITTI odometry root with poses/."),
+    data: Path = typer.Option(None, "--data", help="KITTI odometry root with poses/ (with --resume: moves the run's "
+                              "data root, e.g. to another machine)."),
     train: str = typer.Option("00-06", "--train", help="Training sequences, e.g. 00-06 or 00,02."),
     val: str = typer.Option("07", "--val", help="Validation sequences: the best checkpoint is chosen on these."),
     config: str = typer.Option("paper", "--config", help="paper, small, or a JSON file of model config fields."),
@@ -69,15 +70,18 @@ def train_cmd(
             raise DvloInputError(saved, "nothing to resume: no run folder config")
         cfg = TrainConfig.model_validate(json.loads(saved.read_text())["train"])
     else:
+        if data is None:
+            raise DvloInputError(None, "--data is required (the KITTI odometry root to train on)")
         cfg = TrainConfig(
             data=str(data), train=parse_sequences(train), val=parse_sequences(val), model=config, epochs=epochs,
             batch_size=batch_size, workers=workers, threads=threads, seed=seed, max_steps=max_steps, max_minutes=max_minutes,
             checkpoint_every_steps=checkpoint_every, log_every_steps=log_every, augment=AugmentConfig(enabled=not no_augment),
             optim=OptimConfig(lr=lr, lr_step_epochs=lr_step_epochs),
         )
-    if resume:  # a resumed run may get a new time or step budget
+    if resume:  # a resumed run may get a new time or step budget, and its data may have moved
         cfg = cfg.model_copy(update={"max_steps": max_steps, "max_minutes": max_minutes,
-                                     "threads": threads if threads is not None else cfg.threads})
+                                     "threads": threads if threads is not None else cfg.threads,
+                                     "data": str(data) if data is not None else cfg.data})
     trainer = Trainer(cfg, out, resume=resume, device=device)
     result = trainer.fit()
     if trainer.dist.is_main:

@@ -14,7 +14,6 @@ Degradations are applied to the frames before `odometry.step` is timed, so ms/fr
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 from dataclasses import dataclass, field
