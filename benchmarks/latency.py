@@ -108,6 +108,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--quick", action="store_true", help="smoke run: 3 timed frames, 1 warm-up")
+    ap.add_argument("--config", choices=("paper", "small"), default="paper", help="model preset (default: paper)")
     args = ap.parse_args(argv)
     if args.quick:
         args.frames, args.warmup = 3, 1
@@ -119,7 +120,7 @@ def main(argv: list[str] | None = None) -> None:
 
     from dvlo.data.kitti import read_image, read_scan
     from dvlo.data.kitti_raw import KittiRawDrive
-    from dvlo.model import DVLOConfig
+    from dvlo.model.config import PRESETS
 
     drive = KittiRawDrive(RAW_DATE, DRIVE)
     scans = [read_scan(p) for p in drive.scan_paths]
@@ -130,12 +131,12 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     models = {}
     for name, changes in [
-        ("DVLO cluster (paper)", dict(local_fusion="cluster")),
+        (f"DVLO cluster ({args.config})", dict(local_fusion="cluster")),
         ("DVLO attention", dict(local_fusion="attention")),
         ("DVLO conv", dict(local_fusion="conv")),
         ("DVLO lidar-only", dict(modality="lidar-only")),
     ]:
-        ms, cpu, gpu, model = time_dvlo(DVLOConfig.paper(**changes), drive.calib, scans, images, order, args.warmup,
+        ms, cpu, gpu, model = time_dvlo(PRESETS[args.config](**changes), drive.calib, scans, images, order, args.warmup,
                                    device)
         models[name] = model
         rows.append((name, np.median(ms), np.percentile(ms, 90), np.median(cpu), rss_mib(), gpu))
