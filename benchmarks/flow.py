@@ -27,6 +27,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dvlo.machine import cpu_name
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 
@@ -49,16 +51,6 @@ def synthetic_pairs(n_pairs: int, n_points: int, h: int = 376, w: int = 1241, se
     return out
 
 
-def cpu_name() -> str:
-    """platform.processor() is often empty on Linux: fall back to /proc/cpuinfo's model name."""
-    name = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return name or "?"
 
 
 def sync(device: torch.device) -> None:

@@ -29,6 +29,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dvlo.machine import cpu_name
+
 REPO = Path(__file__).resolve().parents[1]
 RAW_DATE = REPO.parent / "shared" / "data" / "kitti-raw-mini" / "2011_09_26"
 DRIVE = "2011_09_26_drive_0013_sync"
@@ -39,16 +41,6 @@ def replay(n: int, count: int) -> list[int]:
     return [cycle[i % len(cycle)] for i in range(n)]
 
 
-def cpu_name() -> str:
-    """platform.processor() is often empty on Linux; fall back to /proc/cpuinfo's model name."""
-    name = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return name or "unknown CPU"
 
 
 def rss_mib() -> float:

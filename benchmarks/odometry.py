@@ -12,21 +12,17 @@ frames of ../shared/data/kitti-raw-mini after convert-raw (too short for t_rel: 
 from __future__ import annotations
 
 import argparse
-import platform
 import tempfile
 from pathlib import Path
 
 import torch
 
+from dvlo.machine import cpu_name
+
 REPO = Path(__file__).resolve().parents[1]
 RAW_DATE = REPO.parent / "shared" / "data" / "kitti-raw-mini" / "2011_09_26"
 
 
-def cpu_name() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown CPU"
 
 
 def main() -> None:

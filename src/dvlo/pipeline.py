@@ -6,12 +6,13 @@ Used by `dvlo odometry`, `dvlo demo` and the benchmarks, for DVLO and for KISS-I
 from __future__ import annotations
 
 import json
-import platform
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from dvlo.machine import machine_description
 from tqdm import tqdm
 
 from dvlo.data.calib import Calib
@@ -41,7 +42,7 @@ class OdometryRun:
             "ms_per_frame_p90": float(np.percentile(ms, 90)),
             "device": self.device,
             "threads": self.threads,
-            "machine": f"{platform.machine()} {platform.processor() or platform.platform()}",
+            "machine": machine_description(),
         }
 
 

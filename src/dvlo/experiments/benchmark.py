@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dvlo.machine import machine_description
+
 from dvlo.errors import DvloInputError
 from dvlo.experiments.degrade import Degradation, DegradedSequence, parse_degradation
 
@@ -106,7 +108,7 @@ class BenchmarkResult:
 def machine_info(device: str) -> dict:
     import torch
 
-    return {"machine": f"{platform.machine()} {platform.processor() or platform.platform()}",
+    return {"machine": machine_description(),
             "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(), "device": device,
             "torch": torch.__version__, "python": platform.python_version()}
 
