@@ -19,6 +19,16 @@ def _read_umask() -> int:
 _UMASK = _read_umask()
 
 
+def read_lines(path: Path, what: str) -> list[str]:
+    """The lines of a text file; a missing or undecodable file becomes a DvloInputError naming it."""
+    from dvlo.errors import DvloInputError
+
+    try:
+        return path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise DvloInputError(path, f"cannot read {what} ({e.__class__.__name__})") from None
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside `path`; rename it onto `path` only if the block succeeds."""

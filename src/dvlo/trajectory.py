@@ -10,30 +10,33 @@ from pathlib import Path
 import numpy as np
 
 from dvlo.errors import DvloInputError
-from dvlo.fileio import write_text_atomic
+from dvlo.fileio import read_lines, write_text_atomic
 from dvlo.geometry import numpy_se3 as se3
 
 
-def read_kitti_poses(path: str | Path) -> np.ndarray:
-    """Read a KITTI poses file; each line must hold 12 finite numbers."""
-    path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as e:
-        raise DvloInputError(path, f"cannot read poses file ({e.__class__.__name__})") from None
+def _number_rows(path: Path, what: str, count: int, layout: str = "", comments: bool = False) -> list[list[float]]:
+    """Every non-blank line (and, with `comments`, not starting with #) of a text file as `count` numbers;
+    DvloInputError naming the line otherwise."""
     rows = []
-    for k, line in enumerate(lines, start=1):
-        if not line.strip():
+    for k, line in enumerate(read_lines(path, what), start=1):
+        if not line.strip() or (comments and line.startswith("#")):
             continue
         try:
             values = [float(v) for v in line.split()]
         except ValueError:
             raise DvloInputError(path, f"line {k}: not a number") from None
-        if len(values) != 12:
-            raise DvloInputError(path, f"line {k}: expected 12 numbers, found {len(values)}")
+        if len(values) != count:
+            raise DvloInputError(path, f"line {k}: expected {count} numbers{layout}, found {len(values)}")
         rows.append(values)
     if not rows:
         raise DvloInputError(path, "no poses in file")
+    return rows
+
+
+def read_kitti_poses(path: str | Path) -> np.ndarray:
+    """Read a KITTI poses file; each line must hold 12 finite numbers."""
+    path = Path(path)
+    rows = _number_rows(path, "poses file", 12)
     arr = np.asarray(rows, dtype=np.float64)
     if not np.isfinite(arr).all():
         bad = int(np.argwhere(~np.isfinite(arr).all(axis=1))[0, 0]) + 1
@@ -66,23 +69,7 @@ def write_tum_poses(path: str | Path, poses: np.ndarray, times: np.ndarray | Non
 def read_tum_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Read a TUM file -> (times [n], poses [n, 4, 4]). Lines starting with # are comments."""
     path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as e:
-        raise DvloInputError(path, f"cannot read TUM file ({e.__class__.__name__})") from None
-    rows = []
-    for k, line in enumerate(lines, start=1):
-        if not line.strip() or line.startswith("#"):
-            continue
-        try:
-            values = [float(v) for v in line.split()]
-        except ValueError:
-            raise DvloInputError(path, f"line {k}: not a number") from None
-        if len(values) != 8:
-            raise DvloInputError(path, f"line {k}: expected 8 numbers (t x y z qx qy qz qw), found {len(values)}")
-        rows.append(values)
-    if not rows:
-        raise DvloInputError(path, "no poses in file")
+    rows = _number_rows(path, "TUM file", 8, " (t x y z qx qy qz qw)", comments=True)
     arr = np.asarray(rows, dtype=np.float64)
     quat = arr[:, [7, 4, 5, 6]]  # -> (w, x, y, z)
     return arr[:, 0], se3.se3_from_qt(quat, arr[:, 1:4])

@@ -33,6 +33,7 @@ import numpy as np
 from dvlo.data.calib import Calib
 from dvlo.data.kitti import Frame, frame_call, read_image, read_scan
 from dvlo.errors import DvloInputError
+from dvlo.fileio import read_lines
 
 # The 30 OXTS fields in file order (oxts/dataformat.txt; that file names the z acceleration "ay" twice).
 OXTS_FIELDS = (
@@ -170,10 +171,7 @@ def parse_timestamp_ns(text: str) -> int:
 def read_timestamps_ns(path: str | Path) -> np.ndarray:
     """A timestamps.txt -> [n] int64 nanoseconds since the epoch."""
     path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as e:
-        raise DvloInputError(path, f"cannot read timestamps ({e.__class__.__name__})") from None
+    lines = read_lines(path, "timestamps")
     stamps = []
     for k, line in enumerate(lines, start=1):
         if not line.strip():
