@@ -213,7 +213,8 @@ def test_viz_clusters_draws_the_fusers_own_assignment(run_cli, odom_root, checkp
         hook.remove()
         expected = model.local_fusers[level].assign(*captured["args"])[0].numpy()
         assert np.array_equal(view.assignment, expected)
-        # The small config sees only the top-left 192×648 of the 375×1242 frame: level 1 may have no centre there.
+        # The small config halves the 375×1242 frame and sees all of it (the resize fits inside its 192×648).
+        assert view.image.shape[:2] == view.resized_hw == (188, 621)
         assert (view.assignment >= 0).any() or level > 0
         assert set(np.unique(view.assignment[view.assignment >= 0])) <= set(
             view.centres_flat.tolist())
@@ -253,3 +254,4 @@ def test_ablation_configs_on_disk_match_and_commands_share_the_schedule():
     for name, cmd in cmds.items():
         assert cmd.startswith("dvlo train --data data/sim --train 00-06,08-10 --val 07 --batch-size 8 --seed 0")
         assert f"--config configs/ablations/{name}.json --out runs/ablations/{name}" in cmd
+        assert cmd.endswith("--epochs 3 --threads 1 --workers 1")  # the schedule of training/ablations/

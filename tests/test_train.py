@@ -53,6 +53,22 @@ def test_resume_continues_exactly(raw_root, tmp_path, run_cli, one_thread):
     assert list((tmp_path / "b" / "tb").iterdir())
 
 
+def _val_steps(run_dir):
+    with open(run_dir / "log.csv") as f:
+        return [int(r["step"]) for r in csv.DictReader(f) if r["val_ate"]]
+
+
+def test_step_limit_on_an_epochs_last_step_still_validates_it(raw_root, tmp_path, run_cli, one_thread):
+    # 2 steps per epoch: --max-steps 2 ends exactly at the end of epoch 0, which must be validated (and can give
+    # best.pt) before the run stops, and the resumed run must not validate it twice.
+    _train(run_cli, raw_root, tmp_path / "c", "--max-steps", "2")
+    assert _val_steps(tmp_path / "c") == [2]
+    assert (tmp_path / "c" / "best.pt").is_file()
+    _train(run_cli, raw_root, tmp_path / "c", "--resume")
+    assert _val_steps(tmp_path / "c") == [2, 4]
+    assert sorted(_losses(tmp_path / "c")) == [1, 2, 3, 4]
+
+
 def test_ddp_two_cpu_processes_hold_identical_weights(raw_root, tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29533",

@@ -42,9 +42,13 @@ def clusters_cmd(
     view = cluster_assignment(model, seq.scan(frame), seq.image(frame), seq.calib, level)
     title = (f"Sequence {sequence} frame {frame}, level {level}: {len(view.centres_flat)} centres, "
              f"{len(view.highlighted)} clusters coloured")
+    # Say what the model saw: batch_frames resizes by config.image_scale, then crops to config.image_hw.
     full_h, full_w = seq.image(frame).shape[:2]
-    if view.image.shape[:2] != (full_h, full_w):  # batch_frames crops to config.image_hw: say what the model saw
-        vis_h, vis_w = view.image.shape[:2]
-        title += f"\n(the model sees the top-left {vis_h}×{vis_w} of the {full_h}×{full_w} image)"
+    (rh, rw), (vis_h, vis_w) = view.resized_hw, view.image.shape[:2]
+    seen = [] if (rh, rw) == (full_h, full_w) else [f"resized from {full_h}×{full_w} to {rh}×{rw}"]
+    if (vis_h, vis_w) != (rh, rw):
+        seen.append(f"its top-left {vis_h}×{vis_w} only")
+    if seen:
+        title += f"\n(the model sees the image {', '.join(seen)})"
     plot_clusters(out, view, title=title)
     typer.echo(f"wrote {out}")

@@ -4,7 +4,11 @@
     python -m dvlo.experiments.ablations                  # print the train commands
     python -m dvlo.experiments.ablations --write-configs  # (re)write configs/ablations/NAME.json
 
-Each command differs from the shipped model's only in `--config` (the variant's JSON) and `--out`.
+Each command differs from the shipped model's only in `--config` (the variant's JSON), `--out`, and its length:
+three epochs (561 steps), the point at which the shipped run's validation t_rel was best. That checkpoint is the
+`fused` row: training is deterministic with one thread (a fresh `fused` run logged bit-identical losses at steps
+10 and 20), so a fresh three-epoch `fused` run gives the same checkpoint. The committed results are in
+training/ablations/.
 """
 
 from __future__ import annotations
@@ -29,6 +33,9 @@ ABLATIONS: dict[str, dict[str, Any]] = {
 # The shipped model's training run (data, split, schedule, seed); only --config and --out change per variant.
 TRAIN_DATA = "data/sim"
 TRAIN_ARGS = ("--train", "00-06,08-10", "--val", "07", "--batch-size", "8", "--seed", "0")
+# The ablation schedule: the shipped run's first three epochs, one thread (reductions in a fixed order: exact
+# reproduction) and one loader worker, as that run had.
+SCHEDULE = ("--epochs", "3", "--threads", "1", "--workers", "1")
 CONFIG_DIR = Path("configs/ablations")  # relative to the repository root
 
 
@@ -54,7 +61,7 @@ def write_configs(config_dir: str | Path = CONFIG_DIR) -> list[Path]:
 
 
 def train_commands(data: str | Path = TRAIN_DATA, runs: str | Path = "runs/ablations",
-                   config_dir: str | Path = CONFIG_DIR, extra: tuple[str, ...] = ()) -> dict[str, str]:
+                   config_dir: str | Path = CONFIG_DIR, extra: tuple[str, ...] = SCHEDULE) -> dict[str, str]:
     """NAME -> the shell command that trains it (best checkpoint: RUNS/NAME/best.pt)."""
     out = {}
     for name in ABLATIONS:

@@ -263,7 +263,8 @@ def degradation_table(r: BenchmarkResult) -> str:
             notes.append(f"{d.name}: camera {d.camera} on frames "
                          + ", ".join(f"{s} {x}..{y}" for s, x, y in zip(r.sequences, a, b)) + ".")
         elif d.keep_every > 1:
-            notes.append(f"{d.name}: every {d.keep_every}th of the 64 rings kept ({64 // d.keep_every} beams).")
+            notes.append(f"{d.name}: rings 0, {d.keep_every}, {2 * d.keep_every}, ... of the 64 kept "
+                         f"({64 // d.keep_every} beams).")
     title = f"### Sensor degradation (mean over {', '.join(r.sequences)})"
     return f"{title}\n\n{_md(header, rows)}\n\n" + "\n".join(notes) + "\n"
 

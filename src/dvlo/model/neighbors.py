@@ -18,7 +18,14 @@ Selection:
 - random-K: rank the eligible slots by a random key and `topk` (spec §2). In training the keys are fresh each call;
   in eval they are a fixed random order of window slots (seeded), i.e. "the first K valid ones in a random order of
   window slots", so inference is deterministic and reproducible from a checkpoint.
-- exact kNN (cost volume): `topk` of the smallest `where(valid, d², inf)`.
+- exact kNN (cost volume): `topk` of the smallest d², ineligible slots ranked last.
+
+Distances: for a downsampling or same-grid window (set conv, cost volume) the slots of all centres are a strided
+view of the padded source grid (`Tensor.as_strided`, no copy), so d² is three elementwise passes that read the grid
+in order; empty pixels and padded rows get coordinates `_FAR` (1e8 m) away, which puts every ineligible slot far
+without a separate mask pass. On the paper's l0 refinement window (451 slots × 3600 centres) search plus top-K
+take 28 ms of CPU instead of 43 ms with the slots gathered through the index table (one thread, busy machine). An
+upsampling window (centre h // s_h) is not a strided view and keeps the gather.
 """
 
 from __future__ import annotations
@@ -39,11 +46,17 @@ def effective_window(window: tuple[int, int], src_w: int) -> tuple[int, int]:
 
 
 class WindowTable(NamedTuple):
-    """A window as flat source indices, with the two derived forms every search needs, computed once and cached."""
+    """A window as flat source indices, with the two derived forms every search needs, computed once and cached,
+    and its geometry (for the strided-view search)."""
 
     index: Tensor  # [S, L] long flat source pixel, −1 on padded rows
     flat: Tensor  # [1, 1, S·L] the same, clamped to 0 (ready for gather; padded slots are masked by `inside`)
     inside: Tensor  # [S, L] bool: slot inside the grid
+    src_hw: tuple[int, int]
+    out_hw: tuple[int, int]
+    window: tuple[int, int]  # effective (kh, kw), see `effective_window`
+    stride: tuple[int, int]
+    upsample: bool
 
 
 @lru_cache(maxsize=256)
@@ -78,7 +91,8 @@ def _build_table(src_hw, out_hw, window, stride, upsample, device) -> WindowTabl
     flat = rows * ws + cols  # [kh, kw, Ho, Wo]
     inside = (rows >= 0) & (rows < hs)  # rows are zero-padded, never wrapped
     flat = torch.where(inside, flat, torch.full_like(flat, -1)).reshape(kh * kw, ho * wo).contiguous()  # [S, L]
-    return WindowTable(flat, flat.clamp_min(0).reshape(1, 1, -1), flat >= 0)
+    return WindowTable(flat, flat.clamp_min(0).reshape(1, 1, -1), flat >= 0, (hs, ws), (ho, wo), (kh, kw), (sh, sw),
+                       upsample)
 
 
 def window_table(
@@ -112,7 +126,7 @@ class Window:
 
     index: Tensor  # [1 or B, S, L] long flat source pixel (clamped: padded rows read pixel 0 and are not ok)
     ok: Tensor  # [B, S, L] bool: slot inside the grid, source valid (and within the radius, when one is given)
-    d2: Tensor  # [B, S, L] squared distance to the centre
+    d2: Tensor  # [B, S, L] squared distance to the centre; every ineligible slot ranks after every eligible one
 
 
 def gather_points(x: Tensor, index: Tensor) -> Tensor:
@@ -121,6 +135,29 @@ def gather_points(x: Tensor, index: Tensor) -> Tensor:
     S, L = index.shape[-2:]
     flat = index.clamp_min(0).reshape(index.shape[0], 1, S * L).expand(B, C, S * L)  # [B, C, S·L]
     return x.gather(2, flat).view(B, C, S, L)
+
+
+# Coordinate (m) of empty pixels and padded rows in the strided search: their d² (≥ 1e16 for any real point) can
+# never be within a radius or beat an eligible slot, yet stays far below float32's overflow.
+_FAR = 1e8
+_ELIGIBLE_D2 = 1e15  # d² below this is a real neighbour (points within ~3·10⁷ m of each other)
+
+
+def window_view(grid: Tensor, table: WindowTable, fill: float) -> Tensor:
+    """The window slots of every centre as a strided view: `[B, C, Hs, Ws]` -> `[B, C, kh, kw, Ho, Wo]`.
+
+    Columns wrap and rows are padded with `fill`, as in `window_table`; slot (i, j) of output pixel (h, w) reads
+    padded pixel (h·s_h + i, w·s_w + j). Only the (small) padded grid is allocated, never the windows.
+    """
+    kh, kw = table.window
+    sh, sw = table.stride
+    ho, wo = table.out_hw
+    ph, pw = kh // 2, kw // 2
+    x = torch.cat((grid[..., grid.shape[-1] - pw:], grid, grid[..., :pw]), -1) if pw else grid  # columns wrap
+    pad = x.new_full((*x.shape[:-2], ph, x.shape[-1]), fill)
+    x = torch.cat((pad, x, pad), -2).contiguous()  # [B, C, Hs + 2ph, Ws + 2pw]
+    b, c, row, col = x.stride()
+    return x.as_strided((x.shape[0], x.shape[1], kh, kw, ho, wo), (b, c, row, col, sh * row, sw * col))
 
 
 def window_candidates(
@@ -134,19 +171,32 @@ def window_candidates(
 
     `src_xyz` `[B, 3, HW_src]`, `src_valid` `[B, HW_src]`, `ctr_xyz` `[B, 3, L]`, `table` from `window_table`.
     A slot is eligible when it is inside the grid, its source pixel is valid and (if `radius` is given) it lies
-    within `radius` of the centre.
+    within `radius` of the centre. Ineligible slots always rank after eligible ones by d².
     """
     B = src_xyz.shape[0]
     S, L = table.index.shape
+    # Selection is discrete, so d² needs no gradient (and the in-place ops below need no autograd history).
+    src_xyz, ctr_xyz = src_xyz.detach(), ctr_xyz.detach()
+    if not table.upsample:
+        grid = torch.where(src_valid[:, None], src_xyz, _FAR).view(B, 3, *table.src_hw)  # empty pixels far away
+        slots = window_view(grid, table, _FAR)  # [B, 3, kh, kw, Ho, Wo]
+        ctr = ctr_xyz.view(B, 3, 1, 1, *table.out_hw)
+        # Written into a contiguous [B, kh, kw, Ho, Wo] == [B, S, L] buffer: an elementwise op on the overlapping
+        # view would otherwise pick its output layout from the view's strides.
+        d2 = torch.sub(slots[:, 0], ctr[:, 0], out=src_xyz.new_empty(B, *slots.shape[2:])).square_()
+        d2 += (slots[:, 1] - ctr[:, 1]).square_()
+        d2 += (slots[:, 2] - ctr[:, 2]).square_()
+        d2 = d2.view(B, S, L)
+        ok = d2 <= (radius * radius if radius is not None else _ELIGIBLE_D2)
+        return Window(table.flat.view(1, S, L), ok, d2)
     flat = table.flat  # [1, 1, S·L]
     # gather with an expanded index: several times faster on CPU than index_select along the last dim (profiled).
-    # Selection is discrete, so d² needs no gradient (and the in-place ops below need no autograd history).
-    nbr = src_xyz.detach().gather(2, flat.expand(B, 3, S * L)).view(B, 3, S, L)  # [B, 3, S, L]
-    d2 = nbr.sub_(ctr_xyz.detach()[:, :, None, :]).square_().sum(1)  # [B, S, L]
+    nbr = src_xyz.gather(2, flat.expand(B, 3, S * L)).view(B, 3, S, L)  # [B, 3, S, L]
+    d2 = nbr.sub_(ctr_xyz[:, :, None, :]).square_().sum(1)  # [B, S, L]
     ok = src_valid.gather(1, flat[0].expand(B, S * L)).view(B, S, L) & table.inside  # [B, S, L]
     if radius is not None:
         ok = ok & (d2 <= radius * radius)
-    return Window(flat.view(1, S, L), ok, d2)
+    return Window(flat.view(1, S, L), ok, d2.masked_fill_(~ok, torch.inf))
 
 
 def select_random_k(win: Window, k: int, training: bool, seed: int = 0) -> tuple[Tensor, Tensor]:
@@ -171,8 +221,7 @@ def select_knn(win: Window, k: int) -> tuple[Tensor, Tensor]:
     """The K nearest eligible slots per centre (exact within the window, spec §6): same outputs as `select_random_k`."""
     S = win.ok.shape[1]
     k = min(k, S)
-    d2 = torch.where(win.ok, win.d2, torch.full_like(win.d2, torch.inf))  # [B, S, L]
-    slot = d2.topk(k, dim=1, largest=False).indices  # [B, K, L]
+    slot = win.d2.topk(k, dim=1, largest=False).indices  # [B, K, L]; ineligible slots rank last (window_candidates)
     return _take(win, slot)
 
 
@@ -199,4 +248,5 @@ __all__ = [
     "strided_centres",
     "window_candidates",
     "window_table",
+    "window_view",
 ]

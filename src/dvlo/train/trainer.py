@@ -209,7 +209,9 @@ class Trainer:
                     self.save()
                 if stopped:
                     break
-            if stopped is None:  # end of epoch: validate, checkpoint, keep the best on validation only
+            # End of epoch (also when a step or time limit fell on its last batch, so that a run stopped there
+            # still validates it): validate, checkpoint, keep the best on validation only.
+            if self.step_in_epoch >= self.steps_per_epoch:
                 self.epoch, self.step_in_epoch = self.epoch + 1, 0
                 self._end_of_epoch()
         self.logger.close()

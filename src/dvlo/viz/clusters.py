@@ -34,6 +34,7 @@ class ClusterView:
     image: np.ndarray  # [H, W, 3] uint8 the visible image the model saw (resized by image_scale, cropped to
     # config.image_hw)
     highlighted: list[int]  # flat indices of the centres drawn in colour, largest cluster first
+    resized_hw: tuple[int, int]  # the image's size after the image_scale resize, before the crop to image_hw
 
 
 def cluster_assignment(model, scan: np.ndarray, image: np.ndarray, calib, level: int = 0) -> ClusterView:
@@ -71,10 +72,11 @@ def cluster_assignment(model, scan: np.ndarray, image: np.ndarray, calib, level:
     cols = np.minimum(np.arange(vis_w) * wi // Wp, wi - 1)
     pixel = assign[rows[:, None], cols[None, :]]  # [H, W]
     # The same resize the network's input went through, so centres and pixels line up with what is drawn.
-    seen = resize_image(torch.from_numpy(np.asarray(image)).permute(2, 0, 1).float(), cfg.image_scale)
+    seen = resize_image(torch.from_numpy(np.array(image)).permute(2, 0, 1).float(), cfg.image_scale)
     seen = seen.round().clamp(0, 255).to(torch.uint8).permute(1, 2, 0).numpy()  # [h, w, 3]
     return ClusterView(level, assign, pixel, centres_flat, centres_uv, seen[:vis_h, :vis_w],
-                       pick_clusters(assign, centres_flat, centres_uv, min_sep=max(vis_w, vis_h) / 20))
+                       pick_clusters(assign, centres_flat, centres_uv, min_sep=max(vis_w, vis_h) / 20),
+                       (seen.shape[0], seen.shape[1]))
 
 
 def pick_clusters(assign: np.ndarray, centres_flat: np.ndarray, centres_uv: np.ndarray, count: int = 8,
