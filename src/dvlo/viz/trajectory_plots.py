@@ -19,7 +19,8 @@ from dvlo.metrics import kitti
 
 # The devkit draws ground truth red and the estimate blue; further estimates get distinct colours.
 GT_COLOR = "#FF0000"
-EST_COLORS = ("#0000FF", "#00A000", "#FF8C00", "#8B00FF", "#00B5B5", "#A0522D")
+EST_COLORS = ("#0000FF", "#00A000", "#FF8C00", "#8B00FF", "#00B5B5", "#A0522D", "#E377C2", "#7F7F7F", "#BCBD22",
+              "#000000")  # ten distinct colours: the benchmark draws seven estimates
 
 
 def plot_trajectories(
