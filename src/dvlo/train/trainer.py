@@ -205,15 +205,17 @@ class Trainer:
                     stopped = "max_steps"
                 elif cfg.max_minutes is not None and time.monotonic() - start > 60 * cfg.max_minutes:
                     stopped = "max_minutes"
-                if stopped or (cfg.checkpoint_every_steps and self.global_step % cfg.checkpoint_every_steps == 0):
-                    self.save()
                 if stopped:
                     break
+                if cfg.checkpoint_every_steps and self.global_step % cfg.checkpoint_every_steps == 0:
+                    self.save()
             # End of epoch (also when a step or time limit fell on its last batch, so that a run stopped there
             # still validates it): validate, checkpoint, keep the best on validation only.
             if self.step_in_epoch >= self.steps_per_epoch:
                 self.epoch, self.step_in_epoch = self.epoch + 1, 0
                 self._end_of_epoch()
+            elif stopped:
+                self.save()
         self.logger.close()
         shutdown(self.dist)
         return {"epoch": self.epoch, "global_step": self.global_step, "stopped": stopped or "epochs",
