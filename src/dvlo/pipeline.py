@@ -11,14 +11,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from dvlo.machine import machine_description
 from tqdm import tqdm
 
 from dvlo.data.calib import Calib
 from dvlo.data.kitti import KittiOdometrySequence
 from dvlo.errors import FrameError
 from dvlo.fileio import write_text_atomic
+from dvlo.machine import machine_description
 from dvlo.trajectory import write_kitti_poses
 
 
