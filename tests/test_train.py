@@ -69,6 +69,32 @@ def test_step_limit_on_an_epochs_last_step_still_validates_it(raw_root, tmp_path
     assert sorted(_losses(tmp_path / "c")) == [1, 2, 3, 4]
 
 
+def test_init_starts_from_a_checkpoints_weights(raw_root, tmp_path, run_cli, one_thread):
+    from dvlo.checkpoint import read_checkpoint
+    from dvlo.model import DVLO
+    from dvlo.model.config import DVLOConfig
+
+    _train(run_cli, raw_root, tmp_path / "a", "--max-steps", "2")
+    # --lr 0 runs at the schedule's floor, 1e-5, and one Adam step moves each weight by at most about the learning
+    # rate: the new run's parameters must be the checkpoint's to within that, while a fresh initialisation (the
+    # seed-0 weights that run a started from) is two steps of 1e-3 away.
+    _train(run_cli, raw_root, tmp_path / "d", "--init", tmp_path / "a" / "last.pt", "--lr", "0", "--max-steps", "1")
+    a, d = (read_checkpoint(tmp_path / r / "last.pt")["state_dict"] for r in ("a", "d"))
+    torch.manual_seed(0)
+    fresh = dict(DVLO(DVLOConfig.small()).named_parameters())
+    far = 0
+    for k, w in fresh.items():
+        assert (d[k] - a[k]).abs().max() <= 1.5e-5, k
+        far += bool((d[k] - w.detach()).abs().max() > 1e-4)
+    assert far > 0.9 * len(fresh)
+    assert '"init": ' in (tmp_path / "d" / "config.json").read_text()
+    # A checkpoint of another config is refused before anything is written.
+    assert_clean_error(run_cli("train", "--data", raw_root, "--train", "00", "--val", "01", "--config", "paper",
+                               "--init", tmp_path / "a" / "last.pt", "--batch-size", "2", "--out", tmp_path / "e"),
+                       "last.pt", "does not match")
+    assert not (tmp_path / "e").exists()
+
+
 def test_ddp_two_cpu_processes_hold_identical_weights(raw_root, tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29533",

@@ -31,6 +31,8 @@ def parse_sequences(text: str) -> list[str]:
         "Examples:\n\n"
         "  dvlo train --data data/sim --train 00-06 --val 07 --config small --out runs/small\n\n"
         "  dvlo train --data data/sim --train 00-06 --val 07 --config small --out runs/small --resume\n\n"
+        "  dvlo train --data data/sim --train 00-06,08-18 --val 07 --config small --init runs/small/last.pt "
+        "--out runs/more\n\n"
         "  torchrun --nproc_per_node=4 -m dvlo train --data /data/kitti --train 00-06 --val 07 --out runs/paper"
     ),
 )
@@ -49,6 +51,8 @@ def train_cmd(
     workers: int = typer.Option(2, "--workers", help="DataLoader worker processes."),
     threads: int = typer.Option(None, "--threads", help="torch threads (default: torch's; 1 is fastest on 2 cores)."),
     seed: int = typer.Option(0, "--seed"),
+    init: Path = typer.Option(None, "--init", help="Start from this checkpoint's weights (fresh optimiser and "
+                              "schedule); its config must match --config."),
     max_steps: int = typer.Option(None, "--max-steps", help="Stop (with a checkpoint) after this many steps."),
     max_minutes: float = typer.Option(None, "--max-minutes", help="Stop (with a checkpoint) after this long."),
     checkpoint_every: int = typer.Option(None, "--checkpoint-every", help="Also save every N steps."),
@@ -74,7 +78,8 @@ def train_cmd(
             raise DvloInputError(None, "--data is required (the KITTI odometry root to train on)")
         cfg = TrainConfig(
             data=str(data), train=parse_sequences(train), val=parse_sequences(val), model=config, epochs=epochs,
-            batch_size=batch_size, workers=workers, threads=threads, seed=seed, max_steps=max_steps, max_minutes=max_minutes,
+            batch_size=batch_size, workers=workers, threads=threads, seed=seed,
+            init=None if init is None else str(init), max_steps=max_steps, max_minutes=max_minutes,
             checkpoint_every_steps=checkpoint_every, log_every_steps=log_every, augment=AugmentConfig(enabled=not no_augment),
             optim=OptimConfig(lr=lr, lr_step_epochs=lr_step_epochs),
         )

@@ -38,6 +38,9 @@ class TrainConfig(BaseModel):
     # faster than 2 (measured: 3.5 vs 0.2-0.5 pairs/s, small config, while another job ran).
     threads: int | None = None
     seed: int = 0
+    # Warm start: a dvlo checkpoint whose weights (not its optimiser or schedule) start this run; its config must
+    # equal `model`. Recorded here so config.json says where a run's weights came from.
+    init: str | None = None
     augment: AugmentConfig = AugmentConfig()
     optim: OptimConfig = OptimConfig()
     max_steps: int | None = None  # stop after this many optimiser steps in total (CPU budgets)

@@ -78,6 +78,10 @@ class Trainer:
 
         torch.manual_seed(cfg.seed)
         self.model = DVLO(self.model_cfg).to(self.device)
+        if cfg.init is not None and not resume:  # a resumed run has its own weights in state.pt
+            from dvlo.checkpoint import load_checkpoint
+
+            self.model.load_state_dict(load_checkpoint(cfg.init, expected_config=self.model_cfg)[0].state_dict())
         self.optimizer = torch.optim.Adam(self.model.param_groups(cfg.optim.weight_decay), lr=cfg.optim.lr,
                                           betas=cfg.optim.betas)
         self.ddp = self.model
