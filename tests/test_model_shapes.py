@@ -114,3 +114,34 @@ def test_shared_mlp_context_equals_concatenation(training):
         for conv, bn in zip(mlp.convs, mlp.norms):
             ref = torch.relu(bn(conv(ref)))
         assert torch.allclose(explicit, ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("training", [True, False])
+@pytest.mark.parametrize("k, centres", [(4, 7), (8, 50)])  # the first form gathers first, the second transforms
+def test_shared_mlp_pooled_equals_gather_first(training, k, centres):
+    """Applying the first layer to the source points before the gather (set conv, set upconv) is the MLP of the
+    gathered, centred and masked slots, BatchNorm statistics included: slots reading pixel 0 through index −1 and
+    slots with ok False count as the zero input they are in the gather-first form."""
+    from dvlo.model.neighbors import gather_points
+    from dvlo.model.set_conv import SharedMLP, masked_max, transform_first
+
+    torch.manual_seed(0)
+    mlp = SharedMLP(3 + 5, (16, 8)).train(training)
+    with torch.no_grad():
+        for bn in mlp.norms:
+            bn.running_mean.normal_()
+            bn.running_var.uniform_(0.5, 2.0)
+            bn.weight.normal_()
+            bn.bias.normal_()
+    src = torch.randn(2, 3 + 5, 30) * torch.tensor([10.0, 10, 10, 1, 1, 1, 1, 1])[:, None]  # [B, 3+C, N]
+    assert transform_first(30, 3 + 5, k, centres) == (k == 8)
+    index = torch.randint(-1, 30, (2, k, centres))  # [B, K, L]
+    ok = (torch.rand(2, k, centres) > 0.3) & (index >= 0)
+    centre = torch.randn(2, 3, centres) * 10  # [B, 3, L]
+    nbr = gather_points(src, index)  # [B, 3+C, K, L]
+    x = torch.cat((nbr[:, :3] - centre[:, :, None], nbr[:, 3:]), 1) * ok[:, None]
+    want, want_no_centre = masked_max(mlp(x), ok), masked_max(mlp(nbr * ok[:, None]), ok)
+    for grad in (True, False):  # without autograd, eval works in place
+        with torch.set_grad_enabled(grad):
+            torch.testing.assert_close(mlp.pooled(src, index, ok, centre), want, atol=1e-4, rtol=1e-4)
+            torch.testing.assert_close(mlp.pooled(src, index, ok), want_no_centre, atol=1e-4, rtol=1e-4)

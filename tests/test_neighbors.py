@@ -153,6 +153,22 @@ def test_random_k_eval_is_deterministic_and_train_is_random():
     assert not torch.equal(c, d)
 
 
+@pytest.mark.parametrize("k", [3, 40])
+def test_random_k_eval_takes_the_first_eligible_slots_of_one_fixed_order(k):
+    """Eval mode: every centre takes, in order, the first K eligible slots of the same seeded slot order."""
+    from dvlo.model.neighbors import _slot_order_cached
+
+    xyz, valid, ctr, table, win = _candidates(2, 8, 14, (3, 7), (2, 2), 2.5, seed=3)
+    idx, ok = select_random_k(win, k, training=False, seed=7)
+    order = _slot_order_cached(table.shape[0], 7, "cpu").tolist()
+    assert sorted(order) == list(range(table.shape[0]))
+    for b in range(2):
+        for l in range(table.shape[1]):
+            want = [table[s, l].item() for s in order if win.ok[b, s, l]][:k]
+            got = [i for i, o in zip(idx[b, :, l].tolist(), ok[b, :, l].tolist()) if o]
+            assert got == want, (b, l)
+
+
 def test_knn_exact_in_window():
     """Cost-volume kNN: the K nearest valid f2 points of the window, in order; columns wrap."""
     B, H, W, K = 2, 6, 12, 5
@@ -179,5 +195,5 @@ def test_invalid_everywhere_gives_no_selection():
     valid = torch.zeros(1, 4, 8, dtype=torch.bool)
     table = window_table((4, 8), (4, 8), (3, 5))
     win = window_candidates(xyz.reshape(1, 3, -1), valid.reshape(1, -1), xyz.reshape(1, 3, -1), table, 1.0)
-    for sel in (select_random_k(win, 4, training=True), select_knn(win, 4)):
+    for sel in (select_random_k(win, 4, training=True), select_random_k(win, 4, training=False), select_knn(win, 4)):
         assert not sel[1].any()

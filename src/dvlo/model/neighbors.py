@@ -114,10 +114,11 @@ def window_table(
 
 
 @lru_cache(maxsize=256)
-def _slot_keys_cached(slots: int, seed: int, device: str) -> Tensor:
+def _slot_order_cached(slots: int, seed: int, device: str) -> Tensor:
+    """The eval-mode order of window slots: descending seeded random keys, one order for every centre."""
     g = torch.Generator().manual_seed(seed * 1_000_003 + slots)
     with torch.inference_mode(False):  # cached: must stay usable outside inference mode (see window_table)
-        return torch.rand(slots, 1, generator=g).to(device)  # [S, 1], broadcast over output pixels
+        return torch.rand(slots, generator=g).argsort(descending=True).to(device)  # [S]
 
 
 @dataclass
@@ -208,13 +209,30 @@ def select_random_k(win: Window, k: int, training: bool, seed: int = 0) -> tuple
     """
     B, S, L = win.ok.shape
     k = min(k, S)
-    if training:
-        key = torch.rand(B, S, L, device=win.ok.device)  # [B, S, L]
-    else:
-        key = _slot_keys_cached(S, seed, str(win.ok.device)).expand(S, L)  # [S, L]
+    if not training:
+        return _first_k_in_order(win, k, _slot_order_cached(S, seed, str(win.ok.device)))
+    key = torch.rand(B, S, L, device=win.ok.device)  # [B, S, L]
     score = torch.where(win.ok, key, torch.full_like(key, -1.0))  # [B, S, L]
     slot = score.topk(k, dim=1).indices  # [B, K, L]
     return _take(win, slot)
+
+
+def _first_k_in_order(win: Window, k: int, order: Tensor) -> tuple[Tensor, Tensor]:
+    """The first K eligible slots in a fixed slot order, the same for every centre: what a top-K over fixed keys
+    picks, without the top-K (profiled at 7-26 ms per search on the paper grid, against about 2 ms for this).
+
+    With `rank` the running count of eligible slots in that order, the j-th pick is the first slot where rank
+    reaches j: a binary search in each centre's row. A centre with fewer than K eligible slots gets `ok = False`
+    for the rest.
+    """
+    B, S, L = win.ok.shape
+    ok_in_order = win.ok.transpose(1, 2)[..., order]  # [B, L, S]
+    rank = ok_in_order.cumsum(-1, dtype=torch.int32)  # [B, L, S], non-decreasing along S
+    want = torch.arange(1, k + 1, dtype=torch.int32, device=rank.device).expand(B, L, k).contiguous()  # [B, L, K]
+    pos = torch.searchsorted(rank, want)  # [B, L, K]: S where the j-th eligible slot does not exist
+    slot = order[pos.clamp_max(S - 1)].transpose(1, 2)  # [B, K, L]
+    index, ok = _take(win, slot)
+    return index, ok & (pos < S).transpose(1, 2)
 
 
 def select_knn(win: Window, k: int) -> tuple[Tensor, Tensor]:

@@ -43,23 +43,86 @@ class SharedMLP(nn.Module):
         """
         B, C, *spatial = x.shape
         h = x.reshape(B, C, -1)  # [B, C, N]
-        for i, (conv, bn) in enumerate(zip(self.convs, self.norms)):
-            w = conv.weight.flatten(1)  # [D, C(+Cc)]
-            if not self.training:  # fold BN: W' = γ/σ · W
-                scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)  # [D]
-                w = w * scale[:, None]
+        for i in range(len(self.convs)):
+            w, shift = self._layer_weights(i)
             if i == 0 and context is not None:
                 h = torch.matmul(w[:, :C], h)  # [B, D, K·L]
                 per_centre = torch.matmul(w[:, C:], context)  # [B, D, L]
-                h = (h.view(B, -1, *spatial) + per_centre[:, :, None]).reshape(B, -1, h.shape[-1])  # [B, D, K·L]
+                if shift is not None:  # eval: the folded shift joins the per-centre term (one pass over h, not two)
+                    per_centre = per_centre + shift[:, None]
+                h.view(B, -1, *spatial).add_(per_centre[:, :, None])  # in place: matmul saves no output
+                h = self._norm_relu(i, h, None) if shift is None else h.relu_()
             else:
-                h = torch.matmul(w, h)  # [B, D, N]
-            if self.training:
-                h = F.batch_norm(h, bn.running_mean, bn.running_var, bn.weight, bn.bias, True, bn.momentum, bn.eps)
-            else:
-                h += (bn.bias - bn.running_mean * scale)[:, None]  # b' = β − γμ/σ
-            h = h.relu_()
+                h = self._norm_relu(i, torch.matmul(w, h), shift)  # [B, D, N]
         return h.view(B, self.out_ch, *spatial)
+
+    def pooled(self, src: Tensor, index: Tensor, ok: Tensor, centre: Tensor | None = None) -> Tensor:
+        """Max over K of the MLP on the slots `[src_nbr − (centre, 0…)]`, slots with ok False excluded.
+
+        `src` `[B, C, N]` holds every source point (xyz first when `centre` is given), `index`/`ok` `[B, K, L]`
+        pick K slots per centre, `centre` `[B, 3, L]` is subtracted from each slot's xyz. Equal to
+        `masked_max(forward(gather_points(src, index) − centre, zeroed where not ok), ok)`, computed faster:
+        - the first layer is linear, W·(x_j − c) = (W·x)_j − W_xyz·c, so it multiplies each source point once
+          (N·C·D) instead of every slot (K·L·C·D); for the set upconvs, with N a quarter of L and K = 8, that
+          was most of their work;
+        - it runs channels-last (`[slots, D]`), so the gather copies whole rows of D floats: the channel-first
+          gather cost as much as the matmuls (profiled).
+        Empty slots still enter BatchNorm as the zero input they are in the gather-first form. -> `[B, D, L]`
+        """
+        B, C, N = src.shape
+        K, L = index.shape[-2:]
+        if not transform_first(N, C, K, L):  # the first set conv: 3 channels of all 64×1800 pixels
+            nbr = gather_points(src, index)  # [B, C, K, L]
+            x = nbr if centre is None else torch.cat((nbr[:, :3] - centre[:, :, None], nbr[:, 3:]), 1)
+            return masked_max(self(x * ok[:, None].to(x.dtype)), ok)
+        inplace = not torch.is_grad_enabled()  # in-place ops reuse buffers; only where autograd needs nothing
+        m = ok[..., None].to(src.dtype)  # [B, K, L, 1]
+        w, shift = self._layer_weights(0)
+        y = torch.matmul(src.transpose(1, 2), w.t())  # [B, N, D]: the first layer, once per source point
+        rows = (index.clamp_min(0) + N * torch.arange(B, device=index.device)[:, None, None]).reshape(-1)  # [B·K·L]
+        h = y.reshape(B * N, -1).index_select(0, rows).view(B, K, L, -1)  # [B, K, L, D]
+        per_centre = None if centre is None else torch.matmul(centre.transpose(1, 2), w[:, :3].t())[:, None]
+        if self.training:  # BN takes batch statistics, which must see empty slots as the zero input they were
+            h = (h if per_centre is None else h - per_centre) * m
+            h = self._norm_relu(0, h.view(B * K * L, -1), None)
+        else:  # empty slots only need to stay out of the max (below); the folded shift joins the centre term
+            b = shift if per_centre is None else shift - per_centre  # [D] or [B, 1, L, D]
+            h = (h.add_(b) if inplace else h + b).view(B * K * L, -1).relu_()
+        for i in range(1, len(self.convs)):  # [B·K·L, D_i]
+            w, shift = self._layer_weights(i)
+            if self.training:
+                h = self._norm_relu(i, torch.matmul(h, w.t()), None)
+            else:
+                h = torch.addmm(shift, h, w.t()).relu_()  # the shift added inside the matmul, not in a pass
+        h = h.view(B, K, L, self.out_ch)
+        h = h.mul_(m) if inplace else h * m  # ReLU output ≥ 0: zeroing the empty slots excludes them from the max
+        return h.amax(1).transpose(1, 2).contiguous()  # [B, D, L]
+
+    def _layer_weights(self, i: int) -> tuple[Tensor, Tensor | None]:
+        """Layer i's 1×1 conv as a matrix `[D, C]`, BN folded in eval (W' = γ/σ·W), and the folded shift b'."""
+        w = self.convs[i].weight.flatten(1)  # [D, C]
+        if self.training:
+            return w, None
+        bn = self.norms[i]
+        scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)  # [D]
+        return w * scale[:, None], bn.bias - bn.running_mean * scale  # b' = β − γμ/σ
+
+    def _norm_relu(self, i: int, h: Tensor, shift: Tensor | None) -> Tensor:
+        """BN (batch statistics in training, the folded shift in eval) and ReLU, in place, of `[B, D, N]` (or, in
+        training, of channels-last `[N, D]`)."""
+        if shift is None:
+            bn = self.norms[i]
+            h = F.batch_norm(h, bn.running_mean, bn.running_var, bn.weight, bn.bias, True, bn.momentum, bn.eps)
+        else:
+            h += shift[:, None]
+        return h.relu_()
+
+
+def transform_first(n_src: int, channels: int, k: int, centres: int) -> bool:
+    """Whether `SharedMLP.pooled` applies the first layer before the gather: when multiplying the N source points
+    and gathering D-wide rows (N·C·D + K·L·D) is cheaper than gathering C-wide slots and multiplying them all
+    (≈ K·L·C·D). False only for the first set conv (3 channels of every pixel, as many slots as pixels)."""
+    return n_src * channels + k * centres < k * centres * channels
 
 
 def shared_mlp(in_ch: int, widths: tuple[int, ...]) -> SharedMLP:
@@ -115,11 +178,8 @@ class SetConv(nn.Module):
         index, ok = select_random_k(win, self.k, self.training, self.seed)  # [B, K, L] each
         ok = ok & ctr_valid.reshape(B, 1, Ho * Wo)  # an invalid centre gives a zero feature
         src = src_xyz if feat is None else torch.cat((src_xyz, feat.reshape(B, -1, H * W)), 1)  # [B, 3+C, HW]
-        nbr = gather_points(src, index)  # [B, 3+C, K, L]
-        rel = nbr[:, :3] - ctr[:, :, None]  # [B, 3, K, L] xyz_nbr − xyz_ctr
-        x = rel if feat is None else torch.cat((rel, nbr[:, 3:]), 1)  # [B, 3+C, K, L]
-        x = x * ok[:, None].to(x.dtype)  # empty slots enter the MLP as zeros (and are masked from the max)
-        out = masked_max(self.mlp(x), ok)  # [B, D, L]
+        # MLP on [xyz_nbr − xyz_ctr, feat_nbr] of each slot; empty slots enter as zeros and are masked from the max
+        out = self.mlp.pooled(src, index, ok, ctr)  # [B, D, L]
         return PointLevel(ctr_xyz, ctr_valid, out.view(B, self.out_ch, Ho, Wo))
 
 

@@ -10,8 +10,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from dvlo.model.neighbors import gather_points, select_random_k, window_candidates, window_table
-from dvlo.model.set_conv import PointLevel, masked_max, shared_mlp
+from dvlo.model.neighbors import select_random_k, window_candidates, window_table
+from dvlo.model.set_conv import PointLevel, shared_mlp
 
 
 class SetUpConv(nn.Module):
@@ -61,10 +61,10 @@ class SetUpConv(nn.Module):
         L = Hf * Wf
         idx, ok = self.neighbours(coarse, fine) if nbrs is None else nbrs  # [B, K, L] each
         ctr = fine.xyz.reshape(B, 3, L)  # [B, 3, L]
-        src = torch.cat((coarse.xyz.reshape(B, 3, Hc * Wc), coarse_feat.reshape(B, C, Hc * Wc)), 1)
-        nbr = gather_points(src, idx)  # [B, 3+C, K, L]
-        x = torch.cat((nbr[:, :3] - ctr[:, :, None], nbr[:, 3:]), 1) * ok[:, None].to(ctr.dtype)
-        pooled = masked_max(self.mlp(x), ok)  # [B, 64, L]
+        src = torch.cat((coarse.xyz.reshape(B, 3, Hc * Wc), coarse_feat.reshape(B, C, Hc * Wc)), 1)  # [B, 3+C, Nc]
+        # MLP on [Δxyz, coarse feature] of each slot, its first layer applied to the Nc coarse points before the
+        # gather (a quarter of the fine pixels, and K = 8 slots each)
+        pooled = self.mlp.pooled(src, idx, ok, ctr)  # [B, 64, L]
         dense = fine.feat.reshape(B, -1, L)  # [B, Cf, L]
         out = self.mlp2(torch.cat((pooled, dense), 1)[..., None])[..., 0]  # [B, D, L]
         out = out * fine.valid.reshape(B, 1, L).to(out.dtype)  # invalid fine pixels carry nothing
