@@ -219,7 +219,8 @@ def select_random_k(win: Window, k: int, training: bool, seed: int = 0) -> tuple
 
 def _first_k_in_order(win: Window, k: int, order: Tensor) -> tuple[Tensor, Tensor]:
     """The first K eligible slots in a fixed slot order, the same for every centre: what a top-K over fixed keys
-    picks, without the top-K (profiled at 7-26 ms per search on the paper grid, against about 2 ms for this).
+    picks, without the top-K, which is slow along the slot axis (one thread: 7 ms for 105 slots × 3600 centres).
+    The l0 set upconv's whole neighbour search went from 11-14 ms to 7-10 ms with it.
 
     With `rank` the running count of eligible slots in that order, the j-th pick is the first slot where rank
     reaches j: a binary search in each centre's row. A centre with fewer than K eligible slots gets `ok = False`
