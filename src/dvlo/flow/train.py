@@ -1,4 +1,4 @@
-"""Training of the scene-flow network: one linear loop, the structure of the odometry Trainer (dvlo.train.trainer).
+"""Training of the scene-flow network, on the epoch loop it shares with the odometry trainer (dvlo.train.loop).
 
 Run folder:
     RUN/config.json   FlowTrainConfig + FlowNetConfig as used
@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Literal
@@ -25,8 +24,6 @@ from typing import Literal
 import numpy as np
 import torch
 from pydantic import BaseModel, Field
-from torch.utils.data import DataLoader
-from tqdm import tqdm
 
 from dvlo.errors import DvloInputError
 from dvlo.fileio import write_text_atomic
@@ -36,6 +33,7 @@ from dvlo.flow.network import FlowCollate, SceneFlowNet
 from dvlo.flow.sample import FlowSample
 from dvlo.train.config import resolve_config
 from dvlo.train.logger import RunLogger
+from dvlo.train.loop import EpochLoop
 from dvlo.train.sampler import EpochSampler
 from dvlo.train.state import load_state, rng_state, save_state, set_rng_state
 
@@ -209,21 +207,23 @@ def open_training_sets(cfg: FlowTrainConfig, net_cfg: FlowNetConfig):
 
 
 # ----------------------------------------------------------------------------------------------- trainer
-class FlowTrainer:
+class FlowTrainer(EpochLoop):
+    progress_label = "flow epoch"
+
     def __init__(self, cfg: FlowTrainConfig, run_dir: str | Path, resume: bool = False, device: str = "cpu",
                  progress: bool = True, net_cfg: FlowNetConfig | None = None, train_set=None, val_set=None):
         """`net_cfg`, `train_set`, `val_set` override what cfg names (tests pass in-memory data)."""
-        self.cfg, self.run_dir, self.progress = cfg, Path(run_dir), progress
+        self.cfg, self.run_dir, self.show_progress = cfg, Path(run_dir), progress
         self.device = torch.device(device)
         self.net_cfg = net_cfg or resolve_flow_config(cfg.model)
         if train_set is None:
             train_set, val_set = open_training_sets(cfg, self.net_cfg)
-        self.train_set = AugmentedFlowDataset(train_set, cfg.augment, cfg.seed)
+        self.train_data = AugmentedFlowDataset(train_set, cfg.augment, cfg.seed)
         self.val_set = val_set
-        self.sampler = EpochSampler(len(self.train_set), cfg.seed)
+        self.sampler = EpochSampler(len(self.train_data), cfg.seed)
         self.steps_per_epoch = len(self.sampler) // cfg.batch_size
         if self.steps_per_epoch == 0:
-            raise DvloInputError(Path(cfg.data), f"{len(self.train_set)} training pairs cannot fill one batch of "
+            raise DvloInputError(Path(cfg.data), f"{len(self.train_data)} training pairs cannot fill one batch of "
                                                  f"{cfg.batch_size}")
         torch.manual_seed(cfg.seed)
         self.model = SceneFlowNet(self.net_cfg).to(self.device)
@@ -299,48 +299,18 @@ class FlowTrainer:
         self.model.train()
         return {f"val_{k}": m[k] for k in ("epe2d", "acc1px", "epe3d", "epe3d_noc", "acc05")}
 
-    # ---- the loop --------------------------------------------------------------------------------------------
+    # ---- the loop (dvlo.train.loop) ----------------------------------------------------------------------
     def fit(self) -> dict:
-        cfg, start = self.cfg, time.monotonic()
-        stopped = None
-        self.model.train()
-        while self.epoch < cfg.epochs and stopped is None:
-            self.train_set.epoch = self.epoch
-            self.sampler.set_epoch(self.epoch, start=self.step_in_epoch * cfg.batch_size)
-            loader = DataLoader(self.train_set, batch_size=cfg.batch_size, sampler=self.sampler, drop_last=True,
-                                num_workers=cfg.workers, collate_fn=self.collate,
-                                generator=torch.Generator().manual_seed(cfg.seed * 7919 + self.epoch))
-            bar = tqdm(loader, desc=f"flow epoch {self.epoch}", unit="batch", initial=self.step_in_epoch,
-                       total=self.steps_per_epoch, disable=not self.progress)
-            t_last, n_last = time.monotonic(), 0
-            for batch in bar:
-                parts = self.train_step(batch)
-                self.step_in_epoch += 1
-                self.global_step += 1
-                n_last += batch.pc1.shape[0]
-                bar.set_postfix(loss=f"{parts['loss']:.3f}")
-                if self.global_step % cfg.log_every_steps == 0:
-                    now = time.monotonic()
-                    parts["pairs_per_s"] = n_last / max(now - t_last, 1e-9)
-                    t_last, n_last = now, 0
-                    lrs = [g["lr"] for g in self.optimizer.param_groups]
-                    self.logger.log(self.global_step, {"epoch": self.epoch, "lr2d": lrs[0], "lr3d": lrs[1], **parts})
-                if cfg.max_steps is not None and self.global_step >= cfg.max_steps:
-                    stopped = "max_steps"
-                elif cfg.max_minutes is not None and time.monotonic() - start > 60 * cfg.max_minutes:
-                    stopped = "max_minutes"
-                if stopped:
-                    break
-                if cfg.checkpoint_every_steps and self.global_step % cfg.checkpoint_every_steps == 0:
-                    self.save()
-            if self.step_in_epoch >= self.steps_per_epoch:  # end of epoch (also when a budget ends exactly here)
-                self.epoch, self.step_in_epoch = self.epoch + 1, 0
-                self._end_of_epoch()  # validate, checkpoint, keep the best on validation only
-            elif stopped:
-                self.save()
-        self.logger.close()
-        return {"epoch": self.epoch, "global_step": self.global_step, "stopped": stopped or "epochs",
+        stopped = self.run_epochs()
+        return {"epoch": self.epoch, "global_step": self.global_step, "stopped": stopped,
                 "best_val_epe3d": None if math.isinf(self.best_epe3d) else self.best_epe3d}
+
+    def _pairs_in(self, batch) -> int:
+        return batch.pc1.shape[0]
+
+    def _lr_fields(self) -> dict[str, float]:
+        lrs = [g["lr"] for g in self.optimizer.param_groups]
+        return {"lr2d": lrs[0], "lr3d": lrs[1]}
 
     def _end_of_epoch(self) -> None:
         from dvlo.flow.predictor import save_flow_checkpoint

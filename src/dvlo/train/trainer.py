@@ -1,5 +1,6 @@
-"""One linear training loop (nanoGPT style): data, model, optimiser, then epochs of steps with logging,
-validation on the validation sequences only, and atomic checkpoints that resume exactly.
+"""Training of the odometry network: data, model, optimiser, then epochs of steps (the loop shared with the
+scene-flow trainer, dvlo.train.loop) with logging, validation on the validation sequences only, and atomic
+checkpoints that resume exactly.
 
 Run folder:
     runs/NAME/config.json   TrainConfig + DVLOConfig as used
@@ -13,13 +14,10 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
-from tqdm import tqdm
 
 from dvlo.data.kitti import KittiOdometrySequence
 from dvlo.data.pairs import OdometryPairs, PairSample
@@ -28,6 +26,7 @@ from dvlo.fileio import write_text_atomic
 from dvlo.train.config import TrainConfig, resolve_config
 from dvlo.train.distributed import DistInfo, barrier, device_for, init_distributed, shutdown
 from dvlo.train.logger import RunLogger
+from dvlo.train.loop import EpochLoop
 from dvlo.train.sampler import EpochSampler
 from dvlo.train.state import load_state, rng_state, save_state, set_rng_state
 
@@ -52,12 +51,12 @@ def collate(samples: list[PairSample]) -> list[PairSample]:
     return samples  # frames of different N are padded by dvlo.model.inputs.batch_frames
 
 
-class Trainer:
+class Trainer(EpochLoop):
     def __init__(self, cfg: TrainConfig, run_dir: str | Path, resume: bool = False, device: str = "cpu",
                  progress: bool = True):
         from dvlo.model import DVLO
 
-        self.cfg, self.run_dir, self.progress = cfg, Path(run_dir), progress
+        self.cfg, self.run_dir = cfg, Path(run_dir)
         if cfg.threads is not None:
             torch.set_num_threads(cfg.threads)
         self.dist: DistInfo = init_distributed(device)
@@ -69,11 +68,12 @@ class Trainer:
         overlap = set(cfg.train) & set(cfg.val)
         if overlap:
             raise DvloInputError(Path(cfg.data), f"sequences {sorted(overlap)} are in both --train and --val")
-        self.pairs = OdometryPairs(train_seqs, cfg.augment, seed=cfg.seed)
-        self.sampler = EpochSampler(len(self.pairs), cfg.seed, self.dist.rank, self.dist.world)
+        self.show_progress = progress and self.dist.is_main
+        self.train_data, self.collate = OdometryPairs(train_seqs, cfg.augment, seed=cfg.seed), collate
+        self.sampler = EpochSampler(len(self.train_data), cfg.seed, self.dist.rank, self.dist.world)
         self.steps_per_epoch = len(self.sampler) // cfg.batch_size
         if self.steps_per_epoch == 0:
-            raise DvloInputError(Path(cfg.data), f"{len(self.pairs)} training pairs cannot fill one batch of "
+            raise DvloInputError(Path(cfg.data), f"{len(self.train_data)} training pairs cannot fill one batch of "
                                                  f"{cfg.batch_size} on each of {self.dist.world} process(es)")
 
         torch.manual_seed(cfg.seed)
@@ -175,55 +175,25 @@ class Trainer:
         m = evaluate_trajectories(pairs, plot=False)["mean"]
         return {"val_t_rel": m.get("t_rel"), "val_r_rel": m.get("r_rel"), "val_ate": m.get("ate_rmse")}
 
-    # ---- the loop --------------------------------------------------------------------------------------------
+    # ---- the loop (dvlo.train.loop) ----------------------------------------------------------------------
     def fit(self) -> dict:
-        cfg, start = self.cfg, time.monotonic()
-        stopped = None
-        self.model.train()
-        while self.epoch < cfg.epochs and stopped is None:
-            for group in self.optimizer.param_groups:
-                group["lr"] = lr_at_epoch(cfg, self.epoch)
-            self.pairs.epoch = self.epoch
-            self.sampler.set_epoch(self.epoch, start=self.step_in_epoch * cfg.batch_size)
-            # A generator of its own: creating a loader must not draw from the global RNG, or a resumed run's
-            # dropout would differ from the uninterrupted one.
-            loader = DataLoader(self.pairs, batch_size=cfg.batch_size, sampler=self.sampler, drop_last=True,
-                                num_workers=cfg.workers, collate_fn=collate,
-                                generator=torch.Generator().manual_seed(cfg.seed * 7919 + self.epoch))
-            bar = tqdm(loader, desc=f"epoch {self.epoch}", unit="batch", initial=self.step_in_epoch,
-                       total=self.steps_per_epoch, disable=not (self.progress and self.dist.is_main))
-            t_last, n_last = time.monotonic(), 0
-            for samples in bar:
-                parts = self.train_step(samples)
-                self.step_in_epoch += 1
-                self.global_step += 1
-                n_last += len(samples) * self.dist.world
-                bar.set_postfix(loss=f"{parts['loss']:.3f}")
-                if self.global_step % cfg.log_every_steps == 0:
-                    now = time.monotonic()
-                    parts["pairs_per_s"] = n_last / max(now - t_last, 1e-9)
-                    t_last, n_last = now, 0
-                    self.logger.log(self.global_step, {"epoch": self.epoch,
-                                                       "lr": self.optimizer.param_groups[0]["lr"], **parts})
-                if cfg.max_steps is not None and self.global_step >= cfg.max_steps:
-                    stopped = "max_steps"
-                elif cfg.max_minutes is not None and time.monotonic() - start > 60 * cfg.max_minutes:
-                    stopped = "max_minutes"
-                if stopped:
-                    break
-                if cfg.checkpoint_every_steps and self.global_step % cfg.checkpoint_every_steps == 0:
-                    self.save()
-            # End of epoch (also when a step or time limit fell on its last batch, so that a run stopped there
-            # still validates it): validate, checkpoint, keep the best on validation only.
-            if self.step_in_epoch >= self.steps_per_epoch:
-                self.epoch, self.step_in_epoch = self.epoch + 1, 0
-                self._end_of_epoch()
-            elif stopped:
-                self.save()
+        stopped = self.run_epochs()
+        return {"epoch": self.epoch, "global_step": self.global_step, "stopped": stopped,
+                "best_metric": self.best_metric, "best_score": None if math.isinf(self.best_score) else self.best_score}
+
+    def _start_epoch(self) -> None:
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr_at_epoch(self.cfg, self.epoch)
+
+    def _pairs_in(self, samples: list[PairSample]) -> int:
+        return len(samples) * self.dist.world
+
+    def _lr_fields(self) -> dict[str, float]:
+        return {"lr": self.optimizer.param_groups[0]["lr"]}
+
+    def _close(self) -> None:
         self.logger.close()
         shutdown(self.dist)
-        return {"epoch": self.epoch, "global_step": self.global_step, "stopped": stopped or "epochs",
-                "best_metric": self.best_metric, "best_score": None if math.isinf(self.best_score) else self.best_score}
 
     def _end_of_epoch(self) -> None:
         from dvlo.checkpoint import save_checkpoint

@@ -1,0 +1,117 @@
+"""Streaming latency of this checkout against another git revision, alternated, for speed work on a noisy host.
+
+    .venv/bin/python benchmarks/compare_revisions.py --base 2a21c65            # paper config, 1 thread, 4 rounds
+    .venv/bin/python benchmarks/compare_revisions.py --base HEAD~1 --config small --threads 2 --rounds 6
+
+The base revision is checked out into a temporary git worktree. Each round runs one child process per tree
+(PYTHONPATH = that tree's src), base first, on the same real frames of drive 0013 (replayed 0 1 2 3 4 3 2 1 …, 3
+warm-up and 13 timed `Odometry.step` calls, freshly initialised weights with seed 0), so a slow spell of a shared
+host hits both sides alike. The table gives each tree's median over rounds of the per-round median, as process CPU
+time per frame (all threads summed: less disturbed by other jobs than wall time) and as wall time, and the ratio of
+this checkout to the base. It also checks that both trees predict the same poses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+RAW_DATE = REPO.parent / "shared" / "data" / "kitti-raw-mini" / "2011_09_26"
+DRIVE = "2011_09_26_drive_0013_sync"
+ORDER = [0, 1, 2, 3, 4, 3, 2, 1] * 2
+WARMUP = 3
+
+
+def child(config: str, threads: int) -> None:
+    """Time one tree (whichever dvlo is importable) and print one JSON line."""
+    import torch
+
+    from dvlo.data.kitti_raw import KittiRawDrive
+    from dvlo.model import DVLO
+    from dvlo.model.config import PRESETS
+    from dvlo.odometry import Odometry
+
+    torch.set_num_threads(threads)
+    drive = KittiRawDrive(RAW_DATE, DRIVE)
+    scans = [drive.scan(i) for i in range(5)]
+    images = [drive.image(i) for i in range(5)]
+    torch.manual_seed(0)
+    odo = Odometry(DVLO(PRESETS[config]()), drive.calib, "cpu")
+    cpu, wall, poses = [], [], []
+    for n, i in enumerate(ORDER):
+        c0, w0 = time.process_time(), time.perf_counter()
+        poses.append(odo.step(scans[i], images[i]).tolist())
+        if n >= WARMUP:
+            cpu.append(1000 * (time.process_time() - c0))
+            wall.append(1000 * (time.perf_counter() - w0))
+    print(json.dumps({"cpu": statistics.median(cpu), "wall": statistics.median(wall), "poses": poses}))
+
+
+def run_child(tree: Path, config: str, threads: int) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(tree / "src"), "OMP_NUM_THREADS": str(threads)}
+    out = subprocess.run([sys.executable, __file__, "--child", "--config", config, "--threads", str(threads)],
+                         env=env, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--base", help="git revision to compare against (required unless --child)")
+    ap.add_argument("--config", choices=("paper", "small"), default="paper")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--rounds", type=int, default=4)
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        return child(args.config, args.threads)
+    if not args.base:
+        ap.error("--base REVISION is required")
+    from dvlo.machine import cpu_name
+
+    rev = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", args.base], capture_output=True,
+                         text=True, check=True).stdout.strip()
+    head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
+                          text=True, check=True).stdout.strip()
+    dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no"],
+                           capture_output=True, text=True, check=True).stdout.strip()
+    with tempfile.TemporaryDirectory() as tmp:
+        base_tree = Path(tmp) / "base"
+        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(base_tree), rev],
+                       capture_output=True, check=True)
+        try:
+            rounds = {"base": [], "this": []}
+            for r in range(args.rounds):
+                for side, tree in (("base", base_tree), ("this", REPO)):
+                    rounds[side].append(run_child(tree, args.config, args.threads))
+                print(f"round {r + 1}/{args.rounds}: base {rounds['base'][-1]['cpu']:.1f}, this checkout "
+                      f"{rounds['this'][-1]['cpu']:.1f} CPU ms/frame", file=sys.stderr)
+        finally:
+            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(base_tree)],
+                           capture_output=True)
+    pose_diff = float(np.abs(np.array(rounds["base"][0]["poses"]) - np.array(rounds["this"][0]["poses"])).max())
+    med = {s: {k: statistics.median(x[k] for x in rounds[s]) for k in ("cpu", "wall")} for s in rounds}
+    print(f"machine: {platform.machine()} {cpu_name()}, {os.cpu_count()} CPUs, {args.threads} torch thread(s); "
+          f"{args.config} config, {len(ORDER) - WARMUP} timed frames after {WARMUP} warm-up, {args.rounds} rounds")
+    print("| tree | CPU ms/frame per round | median CPU ms/frame | median wall ms/frame |")
+    print("|---|---|---|---|")
+    this = f"this checkout ({head}{' + uncommitted changes' if dirty else ''})"
+    for side, name in (("base", f"base {rev}"), ("this", this)):
+        per_round = ", ".join(f"{x['cpu']:.1f}" for x in rounds[side])
+        print(f"| {name} | {per_round} | {med[side]['cpu']:.1f} | {med[side]['wall']:.1f} |")
+    print(f"this checkout / base: CPU {med['this']['cpu'] / med['base']['cpu']:.3f}, wall "
+          f"{med['this']['wall'] / med['base']['wall']:.3f}; largest pose difference {pose_diff:.2e}")
+
+
+if __name__ == "__main__":
+    main()
