@@ -41,8 +41,6 @@ def replay(n: int, count: int) -> list[int]:
     return [cycle[i % len(cycle)] for i in range(n)]
 
 
-
-
 def rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux reports KiB
 

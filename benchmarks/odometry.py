@@ -23,8 +23,6 @@ REPO = Path(__file__).resolve().parents[1]
 RAW_DATE = REPO.parent / "shared" / "data" / "kitti-raw-mini" / "2011_09_26"
 
 
-
-
 def main() -> None:
     from dvlo.checkpoint import shipped_checkpoint
     from dvlo.data.kitti import KittiOdometrySequence
