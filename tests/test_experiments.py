@@ -238,6 +238,28 @@ def test_viz_clusters_bad_input(run_cli, odom_root, checkpoints, tmp_path):
     assert not (tmp_path / "a.png").exists()
 
 
+def test_viz_training_draws_runs_end_to_end(run_cli, tmp_path):
+    from dvlo.train.trainer import LOG_FIELDS
+
+    for name, steps in (("a", range(10, 110, 10)), ("b", range(10, 60, 10))):
+        run = tmp_path / name
+        run.mkdir()
+        lines = [",".join(["step", *LOG_FIELDS])]
+        for s in steps:
+            row = {f: "" for f in LOG_FIELDS} | {f"l{l}_{k}": str(1.0 / s) for l in range(4) for k in "tq"}
+            if s % 50 == 0:
+                row |= {"val_t_rel": str(100.0 - s / 2), "val_r_rel": "40"}
+            lines.append(",".join([str(s), *(row[f] for f in LOG_FIELDS)]))
+        (run / "log.csv").write_text("\n".join(lines) + "\n")
+    r = run_cli("viz", "training", tmp_path / "a", tmp_path / "b", "--out", tmp_path / "curve.png")
+    assert r.code == 0, r.err
+    png = (tmp_path / "curve.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
+    assert_clean_error(run_cli("viz", "training", tmp_path / "c", "--out", tmp_path / "x.png"), "log.csv",
+                       "no training log")
+    assert not (tmp_path / "x.png").exists()
+
+
 # --------------------------------------------------------------------------------------------------- ablations
 def test_ablation_configs_on_disk_match_and_commands_share_the_schedule():
     want = {"fused": ("fused", "cluster", "adaptive"), "lidar-only": ("lidar-only", "cluster", "adaptive"),

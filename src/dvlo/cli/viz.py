@@ -1,4 +1,4 @@
-"""`dvlo viz`: figures of the model's internals. `dvlo viz clusters` draws the paper's fig. 7."""
+"""`dvlo viz`: figures. `dvlo viz clusters` draws the paper's fig. 7, `dvlo viz training` a run's training curve."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import typer
 from dvlo.cli.app import app
 from dvlo.errors import DvloInputError
 
-viz_app = typer.Typer(help="Figures of the model's internals (paper fig. 7).", no_args_is_help=True,
+viz_app = typer.Typer(help="Figures: the model's internals (paper fig. 7) and training curves.", no_args_is_help=True,
                       rich_markup_mode=None)
 app.add_typer(viz_app, name="viz")
 
@@ -51,4 +51,25 @@ def clusters_cmd(
     if seen:
         title += f"\n(the model sees the image {', '.join(seen)})"
     plot_clusters(out, view, title=title)
+    typer.echo(f"wrote {out}")
+
+
+@viz_app.command(
+    "training",
+    epilog="Example:  dvlo viz training runs/small runs/small-more --out curve.png",
+)
+def training_cmd(
+    runs: list[Path] = typer.Argument(..., metavar="RUN...", help="Run folders (with log.csv), in training order."),
+    out: Path = typer.Option(..., "--out", metavar="PNG", help="Output PNG."),
+    title: str = typer.Option("", "--title"),
+) -> None:
+    """The training curve: loss terms per level and validation t_rel / r_rel over the steps. Several runs, each
+    started with --init from the one before, are drawn end to end with their boundaries marked."""
+    from dvlo.viz.training_plots import plot_training_log
+
+    logs = [r / "log.csv" for r in runs]
+    for log in logs:
+        if not log.is_file():
+            raise DvloInputError(log, "no training log here (is this a `dvlo train` run folder?)")
+    plot_training_log(logs, out, title=title, phase_names=[r.name for r in runs])
     typer.echo(f"wrote {out}")

@@ -1,4 +1,5 @@
-"""The training curve of a run folder (runs/NAME/log.csv) as a PNG: loss terms, learnable weights, validation."""
+"""The training curve of a run folder (runs/NAME/log.csv), or of runs that continue each other, as a PNG: loss
+terms per level and validation t_rel / r_rel."""
 
 from __future__ import annotations
 
@@ -13,12 +14,22 @@ def _column(rows: list[dict], key: str) -> tuple[list[float], list[float]]:
     return [p[0] for p in pts], [p[1] for p in pts]
 
 
-def plot_training_log(log_csv: str | Path, out_png: str | Path, title: str = "") -> None:
+def plot_training_log(log_csvs: str | Path | list[str | Path], out_png: str | Path, title: str = "",
+                      phase_names: list[str] | None = None) -> None:
+    """One run's log.csv, or several runs that continue each other (each started with `--init` from the one
+    before), drawn end to end: each run's steps are offset by the last step of the runs before it, and a dotted
+    line marks where a new run starts."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    with open(log_csv) as f:
-        rows = list(csv.DictReader(f))
+    paths = [log_csvs] if isinstance(log_csvs, (str, Path)) else list(log_csvs)
+    rows, starts, offset = [], [], 0.0
+    for path in paths:
+        with open(path) as f:
+            run = [r for r in csv.DictReader(f) if r.get("step")]
+        starts.append(offset)
+        rows += [{**r, "step": str(float(r["step"]) + offset)} for r in run]
+        offset += max((float(r["step"]) for r in run), default=0.0)
     fig = Figure(figsize=(13, 4.2), layout="constrained")
     FigureCanvasAgg(fig)
     ax_t, ax_q, ax_v = fig.subplots(1, 3)
@@ -42,6 +53,11 @@ def plot_training_log(log_csv: str | Path, out_png: str | Path, title: str = "")
     ax_r.plot(steps_r, r_rel, "s--", color="tab:blue", label="validation r_rel °/100m")
     ax_r.set_ylabel("r_rel °/100 m", color="tab:blue")
     ax_v.set_title("validation (whole sequences, devkit metric)")
+    names = phase_names or [f"run {i + 1}" for i in range(len(paths))]
+    for i, x in enumerate(starts[1:], 1):
+        for ax in (ax_t, ax_q, ax_v):
+            ax.axvline(x, color="k", ls=":", lw=1)
+        ax_t.text(x, 1.0, f" {names[i]}", transform=ax_t.get_xaxis_transform(), va="top", fontsize=8)
     if title:
         fig.suptitle(title)
     with atomic_path(out_png) as tmp:
