@@ -2,13 +2,15 @@
 
     .venv/bin/python benchmarks/compare_revisions.py --base 2a21c65            # paper config, 1 thread, 4 rounds
     .venv/bin/python benchmarks/compare_revisions.py --base HEAD~1 --config small --threads 2 --rounds 6
+    .venv/bin/python benchmarks/compare_revisions.py --base 2a21c65 --config small --mode train   # training steps
 
 The base revision is checked out into a temporary git worktree. Each round runs one child process per tree
 (PYTHONPATH = that tree's src), base first, on the same real frames of drive 0013 (replayed 0 1 2 3 4 3 2 1 …, 3
 warm-up and 13 timed `Odometry.step` calls, freshly initialised weights with seed 0), so a slow spell of a shared
 host hits both sides alike. The table gives each tree's median over rounds of the per-round median, as process CPU
 time per frame (all threads summed: less disturbed by other jobs than wall time) and as wall time, and the ratio of
-this checkout to the base. It also checks that both trees predict the same poses.
+this checkout to the base. It also checks that both trees predict the same poses. `--mode train` times instead one
+optimiser step (forward, loss, backward, Adam) on a batch of two pairs in training mode, and compares the losses.
 """
 
 from __future__ import annotations
@@ -33,35 +35,66 @@ ORDER = [0, 1, 2, 3, 4, 3, 2, 1] * 2
 WARMUP = 3
 
 
-def child(config: str, threads: int) -> None:
+def child(config: str, threads: int, mode: str) -> None:
     """Time one tree (whichever dvlo is importable) and print one JSON line."""
     import torch
 
     from dvlo.data.kitti_raw import KittiRawDrive
     from dvlo.model import DVLO
     from dvlo.model.config import PRESETS
-    from dvlo.odometry import Odometry
 
     torch.set_num_threads(threads)
     drive = KittiRawDrive(RAW_DATE, DRIVE)
     scans = [drive.scan(i) for i in range(5)]
     images = [drive.image(i) for i in range(5)]
     torch.manual_seed(0)
-    odo = Odometry(DVLO(PRESETS[config]()), drive.calib, "cpu")
-    cpu, wall, poses = [], [], []
+    model = DVLO(PRESETS[config]())
+    step = _stream_step(model, drive, scans, images) if mode == "stream" else _train_step(model, drive, scans, images)
+    cpu, wall, outputs = [], [], []
     for n, i in enumerate(ORDER):
         c0, w0 = time.process_time(), time.perf_counter()
-        poses.append(odo.step(scans[i], images[i]).tolist())
+        outputs.append(step(i))
         if n >= WARMUP:
             cpu.append(1000 * (time.process_time() - c0))
             wall.append(1000 * (time.perf_counter() - w0))
-    print(json.dumps({"cpu": statistics.median(cpu), "wall": statistics.median(wall), "poses": poses}))
+    print(json.dumps({"cpu": statistics.median(cpu), "wall": statistics.median(wall), "outputs": outputs}))
 
 
-def run_child(tree: Path, config: str, threads: int) -> dict:
+def _stream_step(model, drive, scans, images):
+    """`Odometry.step` of frame i -> its pose."""
+    from dvlo.odometry import Odometry
+
+    odo = Odometry(model, drive.calib, "cpu")
+    return lambda i: odo.step(scans[i], images[i]).tolist()
+
+
+def _train_step(model, drive, scans, images):
+    """One optimiser step on the batch of the pairs (i, i−1) and (i−1, i) -> its loss (no augmentation)."""
+    import torch
+
+    from dvlo.model.inputs import batch_frames
+
+    opt = torch.optim.Adam(model.param_groups(1e-4), lr=1e-3)
+    model.train()
+
+    def step(i: int) -> float:
+        j = i - 1 if i > 0 else 1
+        src = batch_frames([scans[i], scans[j]], [images[i], images[j]], drive.calib, model.config)
+        tgt = batch_frames([scans[j], scans[i]], [images[j], images[i]], drive.calib, model.config)
+        T = torch.eye(4).expand(2, 4, 4)  # the loss value does not matter here, only its cost
+        loss, _ = model.compute_loss(model(src, tgt), T)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        return loss.item()
+
+    return step
+
+
+def run_child(tree: Path, config: str, threads: int, mode: str) -> dict:
     env = {**os.environ, "PYTHONPATH": str(tree / "src"), "OMP_NUM_THREADS": str(threads)}
-    out = subprocess.run([sys.executable, __file__, "--child", "--config", config, "--threads", str(threads)],
-                         env=env, capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, __file__, "--child", "--config", config, "--threads", str(threads),
+                          "--mode", mode], env=env, capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -71,14 +104,17 @@ def main() -> None:
     ap.add_argument("--config", choices=("paper", "small"), default="paper")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--rounds", type=int, default=4)
+    ap.add_argument("--mode", choices=("stream", "train"), default="stream",
+                    help="stream: Odometry.step per frame; train: one optimiser step on a batch of 2 pairs")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        return child(args.config, args.threads)
+        return child(args.config, args.threads, args.mode)
     if not args.base:
         ap.error("--base REVISION is required")
     from dvlo.machine import cpu_name
 
+    unit, what = ("frame", "pose") if args.mode == "stream" else ("step", "first-step loss")
     rev = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", args.base], capture_output=True,
                          text=True, check=True).stdout.strip()
     head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
@@ -93,24 +129,28 @@ def main() -> None:
             rounds = {"base": [], "this": []}
             for r in range(args.rounds):
                 for side, tree in (("base", base_tree), ("this", REPO)):
-                    rounds[side].append(run_child(tree, args.config, args.threads))
+                    rounds[side].append(run_child(tree, args.config, args.threads, args.mode))
                 print(f"round {r + 1}/{args.rounds}: base {rounds['base'][-1]['cpu']:.1f}, this checkout "
-                      f"{rounds['this'][-1]['cpu']:.1f} CPU ms/frame", file=sys.stderr)
+                      f"{rounds['this'][-1]['cpu']:.1f} CPU ms/{unit}", file=sys.stderr)
         finally:
             subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(base_tree)],
                            capture_output=True)
-    pose_diff = float(np.abs(np.array(rounds["base"][0]["poses"]) - np.array(rounds["this"][0]["poses"])).max())
+    # Poses: every frame. Losses: the first step only, because later steps start from weights that rounding has
+    # already moved apart.
+    n = len(ORDER) if args.mode == "stream" else 1
+    diff = float(np.abs(np.array(rounds["base"][0]["outputs"][:n]) - np.array(rounds["this"][0]["outputs"][:n])).max())
     med = {s: {k: statistics.median(x[k] for x in rounds[s]) for k in ("cpu", "wall")} for s in rounds}
     print(f"machine: {platform.machine()} {cpu_name()}, {os.cpu_count()} CPUs, {args.threads} torch thread(s); "
-          f"{args.config} config, {len(ORDER) - WARMUP} timed frames after {WARMUP} warm-up, {args.rounds} rounds")
-    print("| tree | CPU ms/frame per round | median CPU ms/frame | median wall ms/frame |")
+          f"{args.config} config, {args.mode} mode, {len(ORDER) - WARMUP} timed {unit}s after {WARMUP} warm-up, "
+          f"{args.rounds} rounds")
+    print(f"| tree | CPU ms/{unit} per round | median CPU ms/{unit} | median wall ms/{unit} |")
     print("|---|---|---|---|")
     this = f"this checkout ({head}{' + uncommitted changes' if dirty else ''})"
     for side, name in (("base", f"base {rev}"), ("this", this)):
         per_round = ", ".join(f"{x['cpu']:.1f}" for x in rounds[side])
         print(f"| {name} | {per_round} | {med[side]['cpu']:.1f} | {med[side]['wall']:.1f} |")
     print(f"this checkout / base: CPU {med['this']['cpu'] / med['base']['cpu']:.3f}, wall "
-          f"{med['this']['wall'] / med['base']['wall']:.3f}; largest pose difference {pose_diff:.2e}")
+          f"{med['this']['wall'] / med['base']['wall']:.3f}; largest {what} difference {diff:.2e}")
 
 
 if __name__ == "__main__":
