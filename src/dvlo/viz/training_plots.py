@@ -57,7 +57,8 @@ def plot_training_log(log_csvs: str | Path | list[str | Path], out_png: str | Pa
     for i, x in enumerate(starts[1:], 1):
         for ax in (ax_t, ax_q, ax_v):
             ax.axvline(x, color="k", ls=":", lw=1)
-        ax_t.text(x, 1.0, f" {names[i]}", transform=ax_t.get_xaxis_transform(), va="top", fontsize=8)
+        ax_t.text(x, 1.0 - 0.06 * (i - 1), f" {names[i]}", transform=ax_t.get_xaxis_transform(), va="top",
+                  fontsize=8)  # staggered: runs can be short
     if title:
         fig.suptitle(title)
     with atomic_path(out_png) as tmp:
