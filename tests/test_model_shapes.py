@@ -92,6 +92,16 @@ def test_cpu_and_cuda_agree(drive):
         assert torch.allclose(a, b.cpu(), atol=1e-3), (a, b)
 
 
+def _randomise_batch_norms(mlp) -> None:
+    """Running statistics and affine parameters away from their identity defaults, so that folding BN matters."""
+    with torch.no_grad():
+        for bn in mlp.norms:
+            bn.running_mean.normal_()
+            bn.running_var.uniform_(0.5, 2.0)
+            bn.weight.normal_()
+            bn.bias.normal_()
+
+
 @pytest.mark.parametrize("training", [True, False])
 def test_shared_mlp_context_equals_concatenation(training):
     """The per-centre context path (used by the cost volume) is the MLP of the explicit concatenation."""
@@ -99,12 +109,7 @@ def test_shared_mlp_context_equals_concatenation(training):
 
     torch.manual_seed(0)
     mlp = SharedMLP(5 + 3, (16, 8)).train(training)
-    with torch.no_grad():
-        for bn in mlp.norms:
-            bn.running_mean.normal_()
-            bn.running_var.uniform_(0.5, 2.0)
-            bn.weight.normal_()
-            bn.bias.normal_()
+    _randomise_batch_norms(mlp)
     x = torch.randn(2, 5, 4, 7)  # [B, C, K, L]
     ctx = torch.randn(2, 3, 7)  # [B, Cc, L]
     explicit = mlp(torch.cat((x, ctx[:, :, None].expand(2, 3, 4, 7)), 1))
@@ -127,12 +132,7 @@ def test_shared_mlp_pooled_equals_gather_first(training, k, centres):
 
     torch.manual_seed(0)
     mlp = SharedMLP(3 + 5, (16, 8)).train(training)
-    with torch.no_grad():
-        for bn in mlp.norms:
-            bn.running_mean.normal_()
-            bn.running_var.uniform_(0.5, 2.0)
-            bn.weight.normal_()
-            bn.bias.normal_()
+    _randomise_batch_norms(mlp)
     src = torch.randn(2, 3 + 5, 30) * torch.tensor([10.0, 10, 10, 1, 1, 1, 1, 1])[:, None]  # [B, 3+C, N]
     assert transform_first(30, 3 + 5, k, centres) == (k == 8)
     index = torch.randint(-1, 30, (2, k, centres))  # [B, K, L]

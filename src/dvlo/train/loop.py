@@ -10,6 +10,7 @@ where it stopped. What differs lives in the subclass hooks below.
 from __future__ import annotations
 
 import time
+from abc import ABC, abstractmethod
 from typing import Any
 
 import torch
@@ -17,8 +18,8 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 
-class EpochLoop:
-    """Mixin: `run_epochs()` for a trainer that defines the attributes and hooks listed here.
+class EpochLoop(ABC):
+    """Base: `run_epochs()` for a trainer that defines the attributes and hooks listed here.
 
     Attributes: `cfg` (epochs, batch_size, workers, seed, max_steps, max_minutes, checkpoint_every_steps,
     log_every_steps), `model`, `train_data` (a dataset with an `epoch` attribute, for per-epoch augmentation
@@ -29,25 +30,28 @@ class EpochLoop:
     progress_label = "epoch"
 
     # ---- hooks -----------------------------------------------------------------------------------------------
+    @abstractmethod
     def train_step(self, batch) -> dict[str, float]:
-        raise NotImplementedError
+        """One optimiser step -> the loss terms to log (with 'loss')."""
 
+    @abstractmethod
     def save(self) -> None:
-        raise NotImplementedError
+        """Write the resume state and the newest deployable checkpoint."""
 
+    @abstractmethod
     def _end_of_epoch(self) -> None:
         """Validate, keep the best checkpoint (validation split only) and save the resume state."""
-        raise NotImplementedError
+
+    @abstractmethod
+    def _pairs_in(self, batch) -> int:
+        """Training pairs in one step, all processes together (for pairs/s)."""
+
+    @abstractmethod
+    def _lr_fields(self) -> dict[str, float]:
+        """The learning rates to log."""
 
     def _start_epoch(self) -> None:
         """Before the epoch's first batch (e.g. an epoch-wise learning rate)."""
-
-    def _pairs_in(self, batch) -> int:
-        """Training pairs in one step, all processes together (for pairs/s)."""
-        raise NotImplementedError
-
-    def _lr_fields(self) -> dict[str, float]:
-        raise NotImplementedError
 
     def _close(self) -> None:
         self.logger.close()
