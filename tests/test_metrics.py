@@ -200,6 +200,26 @@ def test_rpe_hand_case():
     assert r.rot_median == pytest.approx(math.degrees(0.01), rel=1e-9)
 
 
+def test_rpe_axes_separates_a_bias_from_noise(gt00):
+    """A fixed error E applied to every relative motion of a real trajectory is all bias: its translation and
+    rotation vector come back as the per-axis means, with zero spread; alternating ±E is all spread, zero mean."""
+    from dvlo.metrics.trajectory import rotation_vectors, rpe_axes
+
+    gt = gt00[:200]
+    rel = np.linalg.inv(gt[:-1]) @ gt[1:]  # [n-1, 4, 4]
+    E = se3(rot_z(math.radians(0.15)) @ rot_y(math.radians(-0.05)), [0.01, -0.02, 0.25])  # roll, yaw, speed
+    biased = rpe_axes(gt, chain(gt[0], rel @ E))
+    np.testing.assert_allclose(biased["t_mean"], [0.01, -0.02, 0.25], atol=1e-9)
+    np.testing.assert_allclose(biased["r_mean_deg"], np.degrees(rotation_vectors(E[:3, :3])), atol=1e-9)
+    np.testing.assert_allclose(biased["t_std"] + biased["r_std_deg"], 0.0, atol=1e-9)
+    # small-angle check of the rotation vector itself: about z by 0.15°, about y by −0.05°
+    np.testing.assert_allclose(np.degrees(rotation_vectors(E[:3, :3])), [0.0, -0.05, 0.15], atol=1e-4)
+    signs = np.where(np.arange(len(rel)) % 2 == 0, 1, -1)
+    noisy = rpe_axes(gt, chain(gt[0], [T @ (E if s > 0 else np.linalg.inv(E)) for T, s in zip(rel, signs)]))
+    assert abs(noisy["t_mean"][2]) < 0.01 and noisy["t_std"][2] == pytest.approx(0.25, rel=1e-2)
+    np.testing.assert_allclose(rotation_vectors(np.eye(3)), 0.0)
+
+
 def test_agrees_with_kiss_icp_devkit_port(gt00):
     # KISS-ICP ships a C++ port of the devkit (float results; its rotation uses pi ~ 3.14 and deg/m) and an
     # Eigen::umeyama ATE: an independent implementation to agree with.

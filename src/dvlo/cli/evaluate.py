@@ -38,9 +38,10 @@ def evaluate_cmd(
     """Evaluate estimated trajectories against ground truth, as the KITTI devkit does.
 
     The k-th --gt pairs with the k-th --est. Per sequence: t_rel (%) and r_rel (deg/100 m) over segments of
-    100..800 m, ATE RMSE (m) with SE(3) alignment and without, per-frame RPE (m, deg). Over several sequences,
-    "mean" is the plain mean of the per-sequence values (the papers' column) and "pooled" the mean over all
-    segments (the KITTI leaderboard). Writes DIR/metrics.json (full precision, null where a path under 100 m
+    100..800 m, ATE RMSE (m) with SE(3) alignment and without, per-frame RPE (m, deg), and in metrics.json
+    the per-frame error's mean and spread per camera axis (a bias drifts the path however small the noise).
+    Over several sequences, "mean" is the plain mean of the per-sequence values (the papers' column) and
+    "pooled" the mean over all segments (the KITTI leaderboard). Writes DIR/metrics.json (full precision, null where a path under 100 m
     has no segments) and DIR/NAME.png (top view x-z, errors against segment length), and prints a table.
     Every input is checked before anything is written.
     """

@@ -22,7 +22,7 @@ from dvlo.metrics import trajectory as traj
 # rotation degrees, path_length m.
 SEQUENCE_KEYS = (
     "t_rel", "r_rel", "segments", "ate_rmse", "ate_rmse_unaligned", "rpe_trans_mean", "rpe_trans_median",
-    "rpe_rot_mean", "rpe_rot_median", "frames", "path_length",
+    "rpe_rot_mean", "rpe_rot_median", "rpe_axes", "frames", "path_length",
 )  # fmt: skip
 # The per-sequence values that "mean" averages (plain mean over sequences).
 MEAN_KEYS = (
@@ -44,6 +44,7 @@ class SequenceMetrics:
     rpe_trans_median: float  # per-frame relative translation error, median, m
     rpe_rot_mean: float  # per-frame relative rotation error, mean, degrees
     rpe_rot_median: float  # per-frame relative rotation error, median, degrees
+    rpe_axes: dict[str, list[float]]  # per-axis bias and spread of the per-frame error (`trajectory.rpe_axes`)
     frames: int  # number of poses
     path_length: float  # ground-truth path length, m
     # Raw errors, kept for pooling and plots; not written to JSON.
@@ -79,6 +80,7 @@ def evaluate_sequence(gt: np.ndarray, est: np.ndarray, est_path: str | Path | No
         rpe_trans_median=float(np.median(rpe_t)),
         rpe_rot_mean=float(np.mean(rpe_r)),
         rpe_rot_median=float(np.median(rpe_r)),
+        rpe_axes=traj.rpe_axes(gt, est),
         frames=int(len(gt)),
         path_length=float(kitti.path_distances(gt)[-1]),
         errors=errors,

@@ -3,6 +3,9 @@
 - ATE: RMSE of the position error, with and without SE(3) alignment (Umeyama 1991, rotation + translation, no
   scale), in m.
 - RPE: per-frame (frame i -> i+1) relative translation error in m and rotation error in degrees, mean and median.
+- RPE per axis: the same per-frame error split into camera-0 axes (x right, y down, z forward), mean and standard
+  deviation of each. A mean far from zero is a bias (a speed scale, a steady roll) that drifts the trajectory
+  however small the noise; the magnitudes above cannot tell a bias from noise.
 
 float64 numpy; no matplotlib.
 """
@@ -56,6 +59,31 @@ def rpe_errors(gt: np.ndarray, est: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     rel_est = np.linalg.inv(est[:-1]) @ est[1:]  # [n-1, 4, 4]
     err = np.linalg.inv(rel_gt) @ rel_est  # [n-1, 4, 4]
     return np.linalg.norm(err[:, :3, 3], axis=1), np.degrees(rotation_error(err[:, :3, :3]))
+
+
+def rotation_vectors(R: np.ndarray) -> np.ndarray:
+    """The rotation vector (axis·angle, radians) of each [..., 3, 3] rotation; exact below 180°."""
+    w = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    s = np.linalg.norm(w, axis=-1)  # sin(angle)
+    angle = np.arctan2(s, (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0) / 2.0)
+    # angle / sin(angle) -> 1 at the identity, where w itself is the (vanishing) rotation vector.
+    scale = np.where(s > 1e-12, angle / np.maximum(s, 1e-12), 1.0)
+    return w * scale[..., None]
+
+
+def rpe_axes(gt: np.ndarray, est: np.ndarray) -> dict[str, list[float]]:
+    """Per-frame relative errors per camera-0 axis (x, y, z): translation in m and rotation-vector components in
+    degrees (about x: pitch, y: yaw, z: roll), each as mean and standard deviation over the frame pairs."""
+    gt, est = np.asarray(gt, np.float64), np.asarray(est, np.float64)
+    err = np.linalg.inv(np.linalg.inv(gt[:-1]) @ gt[1:]) @ (np.linalg.inv(est[:-1]) @ est[1:])  # [n-1, 4, 4]
+    t = err[:, :3, 3]  # [n-1, 3]
+    r = np.degrees(rotation_vectors(err[:, :3, :3]))  # [n-1, 3]
+    return {
+        "t_mean": t.mean(0).tolist(),
+        "t_std": t.std(0).tolist(),
+        "r_mean_deg": r.mean(0).tolist(),
+        "r_std_deg": r.std(0).tolist(),
+    }
 
 
 @dataclass(frozen=True)
