@@ -2,9 +2,11 @@
 # The simulated data of the shipped checkpoint (MODEL_CARD.md) and of the held-out evaluation, reproducibly.
 #   scripts/make_sim_data.sh [TRAIN_ROOT] [TEST_ROOT]     (defaults: data/sim and data/simtest)
 # Training: 00-06 replay the first 150 frames of the real KITTI trajectories 00-06 (../shared/data), 08-10 drive
-# the bicycle model, 11-14 replay later stretches of 00, 02 and 05, 15-18 drive the bicycle model; 07 is the
-# validation sequence. Test: 21-24, seeds 3001-3004, used by no training run.
-# About 1 CPU-second a frame: ~45 min for the 2850 training frames and ~15 min for the 800 test frames on 2 cores.
+# the bicycle model, 11-14 replay later stretches of 00, 02 and 05, 15-18 drive the bicycle model, 26-33 mix both;
+# validation: 07 (seed 1, the trainer's selector of runs 1-4), 19 and 25 (seeds 2001-2002, added after run 3 to
+# choose between runs; `--val 07,19,25`). Test: 21-24, seeds 3001-3004, used by no training run and no choice.
+# About 1 CPU-second a frame: ~75 min for the 3900 training and 450 validation frames
+# and ~15 min for the 800 test frames on 2 cores.
 set -euo pipefail
 TRAIN=${1:-data/sim}
 TEST=${2:-data/simtest}
@@ -24,16 +26,31 @@ for spec in 07:mixed 08:urban 09:tunnel 10:suburban 15:urban 16:highway 17:subur
 done
 # More training variety (run 1 overfit 00-10): stretches of the real trajectories further in, with the turns the
 # first 150 frames lack (START is a 0-based frame index).
-for spec in 11:00:1000:urban 12:02:2000:suburban 13:05:1200:mixed 14:00:3000:suburban; do
-  IFS=: read -r seq src start preset <<< "$spec"
-  if [ ! -f "$TRAIN/poses/$seq.txt" ]; then
+# Run 4 (its 3-finetune start had begun to overfit 2850 frames) added 26-29 and 33, again stretches further in,
+# and 30-32 on the bicycle model.
+replay() {  # replay ROOT SEQ SOURCE START PRESET SEED
+  if [ ! -f "$1/poses/$2.txt" ]; then
     slice=$(mktemp)
-    sed -n "$((start + 1)),$((start + 150))p" "$POSES/$src.txt" > "$slice"
-    "$DVLO" simulate --out "$TRAIN" --sequences "$seq" --frames 150 --seed 1 --preset "$preset" \
-      --trajectory "$slice" --workers 2
+    sed -n "$(($4 + 1)),$(($4 + 150))p" "$POSES/$3.txt" > "$slice"
+    "$DVLO" simulate --out "$1" --sequences "$2" --frames 150 --seed "$6" --preset "$5" --trajectory "$slice" \
+      --workers 2
     rm -f "$slice"
   fi
+}
+for spec in 11:00:1000:urban 12:02:2000:suburban 13:05:1200:mixed 14:00:3000:suburban \
+    26:00:2000:urban 27:02:3500:suburban 28:05:2200:mixed 29:06:600:urban 33:01:500:highway; do
+  IFS=: read -r seq src start preset <<< "$spec"
+  replay "$TRAIN" "$seq" "$src" "$start" "$preset" 1
 done
+for spec in 30:highway 31:tunnel 32:mixed; do
+  seq=${spec%%:*}
+  [ -f "$TRAIN/poses/$seq.txt" ] || "$DVLO" simulate --out "$TRAIN" --sequences "$seq" --frames 150 --seed 1 \
+    --preset "${spec#*:}" --workers 2
+done
+# Extra validation worlds (seeds used by no training sequence): 19 replays KITTI 03 from frame 300, 25 a highway.
+replay "$TRAIN" 19 03 300 urban 2001
+[ -f "$TRAIN/poses/25.txt" ] || "$DVLO" simulate --out "$TRAIN" --sequences 25 --frames 150 --seed 2002 \
+  --preset highway --workers 2
 for spec in 21:3001:urban 22:3002:suburban 23:3003:highway 24:3004:tunnel; do
   IFS=: read -r seq seed preset <<< "$spec"
   [ -f "$TEST/poses/$seq.txt" ] || "$DVLO" simulate --out "$TEST" --sequences "$seq" --frames 200 --seed "$seed" \

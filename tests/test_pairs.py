@@ -69,6 +69,25 @@ def test_augmentation_keeps_ground_truth_consistent_and_is_reproducible():
     assert not np.allclose(a.T_gt, pairs[2].T_gt)
 
 
+def test_augment_probability_leaves_the_rest_of_the_pairs_untouched():
+    seq = FakeSequence(n=120)
+    plain = OdometryPairs([seq])
+    paper = OdometryPairs([seq], augment=AugmentConfig(), seed=3)
+    always = OdometryPairs([seq], augment=AugmentConfig(probability=1.0), seed=3)
+    half = OdometryPairs([seq], augment=AugmentConfig(probability=0.5), seed=3)
+    never = OdometryPairs([seq], augment=AugmentConfig(probability=0.0), seed=3)
+    flags = []
+    for k in range(1, len(seq)):
+        np.testing.assert_array_equal(always[k].T_gt, paper[k].T_gt)  # 1.0 is the paper's draw, exactly
+        np.testing.assert_array_equal(never[k].T_gt, plain[k].T_gt)
+        s = half[k]
+        assert _residual(s) < 1e-3
+        augmented = not (np.allclose(s.aug1, np.eye(4)) and np.allclose(s.aug2, np.eye(4)))
+        assert augmented or np.array_equal(s.T_gt, plain[k].T_gt)
+        flags.append(augmented)
+    assert 0.3 < np.mean(flags) < 0.7
+
+
 def test_augmentation_ranges():
     rng = np.random.default_rng(0)
     cfg = AugmentConfig()

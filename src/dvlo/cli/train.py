@@ -58,6 +58,8 @@ def train_cmd(
     checkpoint_every: int = typer.Option(None, "--checkpoint-every", help="Also save every N steps."),
     log_every: int = typer.Option(10, "--log-every", help="Log (CSV, TensorBoard) every N steps."),
     no_augment: bool = typer.Option(False, "--no-augment", help="Turn off the paper's rigid augmentation."),
+    augment_prob: float = typer.Option(1.0, "--augment-prob", min=0.0, max=1.0,
+                                       help="Fraction of pairs augmented (paper: 1; images are never augmented)."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
 ) -> None:
     """Train on pairs (i, i-1) with the paper's loss, augmentation and optimiser; checkpoint every epoch."""
@@ -80,7 +82,8 @@ def train_cmd(
             data=str(data), train=parse_sequences(train), val=parse_sequences(val), model=config, epochs=epochs,
             batch_size=batch_size, workers=workers, threads=threads, seed=seed,
             init=None if init is None else str(init), max_steps=max_steps, max_minutes=max_minutes,
-            checkpoint_every_steps=checkpoint_every, log_every_steps=log_every, augment=AugmentConfig(enabled=not no_augment),
+            checkpoint_every_steps=checkpoint_every, log_every_steps=log_every,
+            augment=AugmentConfig(enabled=not no_augment, probability=augment_prob),
             optim=OptimConfig(lr=lr, lr_step_epochs=lr_step_epochs),
         )
     if resume:  # a resumed run may get a new time or step budget, and its data may have moved

@@ -28,6 +28,9 @@ class AugmentConfig:
     yaw_clip: float = 0.1
     t_sigma: tuple[float, float, float] = (0.5, 0.1, 0.05)  # x, y, z in m
     t_clip: tuple[float, float, float] = (1.0, 0.2, 0.15)
+    # Fraction of pairs augmented. The paper augments every pair (1.0). Images are not augmented, so in an augmented
+    # pair the image motion contradicts the target: below 1, the rest keep a consistent image motion cue.
+    probability: float = 1.0
 
 
 def sample_augmentation(rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
@@ -103,13 +106,16 @@ class OdometryPairs:
             # One generator per (seed, epoch, sample): the same sample gets the same augmentation on resume and
             # in every DataLoader worker layout.
             rng = np.random.default_rng((self.seed, self.epoch, k))
-            T_aug = sample_augmentation(rng, self.augment)
-            if rng.random() < 0.5:  # augment f2: its points move by T_aug, so T_gt <- T_aug · T_gt
-                a2, aug2 = transform(T_aug, xyz2), T_aug
-                T_gt = T_aug @ T_gt
-            else:  # augment f1: T_gt <- T_gt · T_aug⁻¹
-                a1, aug1 = transform(T_aug, xyz1), T_aug
-                T_gt = T_gt @ np.linalg.inv(T_aug)
+            # The coin is drawn only below 1, so runs at the paper's setting keep their exact augmentations.
+            p = self.augment.probability
+            if p >= 1.0 or rng.random() < p:
+                T_aug = sample_augmentation(rng, self.augment)
+                if rng.random() < 0.5:  # augment f2: its points move by T_aug, so T_gt <- T_aug · T_gt
+                    a2, aug2 = transform(T_aug, xyz2), T_aug
+                    T_gt = T_aug @ T_gt
+                else:  # augment f1: T_gt <- T_gt · T_aug⁻¹
+                    a1, aug1 = transform(T_aug, xyz1), T_aug
+                    T_gt = T_gt @ np.linalg.inv(T_aug)
         return PairSample(
             xyz1=np.ascontiguousarray(a1),
             xyz2=np.ascontiguousarray(a2),
