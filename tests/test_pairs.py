@@ -72,13 +72,16 @@ def test_augmentation_keeps_ground_truth_consistent_and_is_reproducible():
 def test_augment_probability_leaves_the_rest_of_the_pairs_untouched():
     seq = FakeSequence(n=120)
     plain = OdometryPairs([seq])
-    paper = OdometryPairs([seq], augment=AugmentConfig(), seed=3)
     always = OdometryPairs([seq], augment=AugmentConfig(probability=1.0), seed=3)
     half = OdometryPairs([seq], augment=AugmentConfig(probability=0.5), seed=3)
     never = OdometryPairs([seq], augment=AugmentConfig(probability=0.0), seed=3)
     flags = []
     for k in range(1, len(seq)):
-        np.testing.assert_array_equal(always[k].T_gt, paper[k].T_gt)  # 1.0 is the paper's draw, exactly
+        # At 1.0 no coin is drawn: the augmentation is the first draw of the sample's generator, as before the
+        # option existed, so runs saved earlier resume with the same augmentations.
+        a = always[k]
+        first = sample_augmentation(np.random.default_rng((3, 0, k)), AugmentConfig())
+        np.testing.assert_array_equal(a.aug2 if np.allclose(a.aug1, np.eye(4)) else a.aug1, first)
         np.testing.assert_array_equal(never[k].T_gt, plain[k].T_gt)
         s = half[k]
         assert _residual(s) < 1e-3

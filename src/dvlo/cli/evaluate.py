@@ -41,9 +41,9 @@ def evaluate_cmd(
     100..800 m, ATE RMSE (m) with SE(3) alignment and without, per-frame RPE (m, deg), and in metrics.json
     the per-frame error's mean and spread per camera axis (a bias drifts the path however small the noise).
     Over several sequences, "mean" is the plain mean of the per-sequence values (the papers' column) and
-    "pooled" the mean over all segments (the KITTI leaderboard). Writes DIR/metrics.json (full precision, null where a path under 100 m
-    has no segments) and DIR/NAME.png (top view x-z, errors against segment length), and prints a table.
-    Every input is checked before anything is written.
+    "pooled" the mean over all segments (the KITTI leaderboard). Writes DIR/metrics.json (full precision, null
+    where a path under 100 m has no segments) and DIR/NAME.png (top view x-z, errors against segment length),
+    and prints a table. Every input is checked before anything is written.
     """
     from dvlo.fileio import atomic_dir
     from dvlo.metrics.report import evaluate_trajectories, format_table, load_pairs
