@@ -18,16 +18,18 @@ for s in 0 1 2 3 4 5 6; do
   [ -f "$TRAIN/poses/$seq.txt" ] || "$DVLO" simulate --out "$TRAIN" --sequences "$seq" --frames 150 --seed 1 \
     --preset "${presets[$s]}" --trajectory "$POSES/$seq.txt" --workers 2
 done
-# Bicycle-model drives: validation 07, training 08-10 and (added for more variety, after run 1) 15-18.
-for spec in 07:mixed 08:urban 09:tunnel 10:suburban 15:urban 16:highway 17:suburban 18:tunnel; do
-  seq=${spec%%:*}
-  [ -f "$TRAIN/poses/$seq.txt" ] || "$DVLO" simulate --out "$TRAIN" --sequences "$seq" --frames 150 --seed 1 \
-    --preset "${spec#*:}" --workers 2
+drive() {  # drive ROOT SEQ PRESET SEED: the kinematic bicycle model
+  [ -f "$1/poses/$2.txt" ] || "$DVLO" simulate --out "$1" --sequences "$2" --frames 150 --seed "$4" --preset "$3" \
+    --workers 2
+}
+# Bicycle-model drives: validation 07, training 08-10, 15-18 (added for more variety, after run 1) and 30-32 (run 4).
+for spec in 07:mixed 08:urban 09:tunnel 10:suburban 15:urban 16:highway 17:suburban 18:tunnel \
+    30:highway 31:tunnel 32:mixed; do
+  drive "$TRAIN" "${spec%%:*}" "${spec#*:}" 1
 done
 # More training variety (run 1 overfit 00-10): stretches of the real trajectories further in, with the turns the
 # first 150 frames lack (START is a 0-based frame index).
-# Run 4 (its 3-finetune start had begun to overfit 2850 frames) added 26-29 and 33, again stretches further in,
-# and 30-32 on the bicycle model.
+# Run 4 (its 3-finetune start had begun to overfit 2850 frames) added 26-29 and 33, again stretches further in.
 replay() {  # replay ROOT SEQ SOURCE START PRESET SEED
   if [ ! -f "$1/poses/$2.txt" ]; then
     slice=$(mktemp)
@@ -42,15 +44,9 @@ for spec in 11:00:1000:urban 12:02:2000:suburban 13:05:1200:mixed 14:00:3000:sub
   IFS=: read -r seq src start preset <<< "$spec"
   replay "$TRAIN" "$seq" "$src" "$start" "$preset" 1
 done
-for spec in 30:highway 31:tunnel 32:mixed; do
-  seq=${spec%%:*}
-  [ -f "$TRAIN/poses/$seq.txt" ] || "$DVLO" simulate --out "$TRAIN" --sequences "$seq" --frames 150 --seed 1 \
-    --preset "${spec#*:}" --workers 2
-done
 # Extra validation worlds (seeds used by no training sequence): 19 replays KITTI 03 from frame 300, 25 a highway.
 replay "$TRAIN" 19 03 300 urban 2001
-[ -f "$TRAIN/poses/25.txt" ] || "$DVLO" simulate --out "$TRAIN" --sequences 25 --frames 150 --seed 2002 \
-  --preset highway --workers 2
+drive "$TRAIN" 25 highway 2002
 for spec in 21:3001:urban 22:3002:suburban 23:3003:highway 24:3004:tunnel; do
   IFS=: read -r seq seed preset <<< "$spec"
   [ -f "$TEST/poses/$seq.txt" ] || "$DVLO" simulate --out "$TEST" --sequences "$seq" --frames 200 --seed "$seed" \
