@@ -69,7 +69,8 @@ def evaluate_sequence(gt: np.ndarray, est: np.ndarray, est_path: str | Path | No
     errors = kitti.kitti_segment_errors(gt, est)  # [S, 4]
     e_al = traj.position_errors(gt, est, align=True) ** 2  # [n]
     e_un = traj.position_errors(gt, est, align=False) ** 2  # [n]
-    rpe_t, rpe_r = traj.rpe_errors(gt, est)  # [n-1], [n-1]
+    frame_err = traj.frame_errors(gt, est)  # [n-1, 4, 4], shared by both RPE forms
+    rpe_t, rpe_r = traj.rpe_errors(gt, est, frame_err)  # [n-1], [n-1]
     return SequenceMetrics(
         t_rel=kitti.t_rel_percent(errors),
         r_rel=kitti.r_rel_deg_per_100m(errors),
@@ -80,7 +81,7 @@ def evaluate_sequence(gt: np.ndarray, est: np.ndarray, est_path: str | Path | No
         rpe_trans_median=float(np.median(rpe_t)),
         rpe_rot_mean=float(np.mean(rpe_r)),
         rpe_rot_median=float(np.median(rpe_r)),
-        rpe_axes=traj.rpe_axes(gt, est),
+        rpe_axes=traj.rpe_axes(gt, est, frame_err),
         frames=int(len(gt)),
         path_length=float(kitti.path_distances(gt)[-1]),
         errors=errors,

@@ -48,16 +48,23 @@ def ate_rmse(gt: np.ndarray, est: np.ndarray, align: bool = True) -> float:
     return float(np.sqrt(np.mean(e**2)))
 
 
-def rpe_errors(gt: np.ndarray, est: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-frame relative pose errors: translation |t| in m and rotation angle in degrees, each [n-1].
+def frame_errors(gt: np.ndarray, est: np.ndarray) -> np.ndarray:
+    """Per-frame relative pose errors Err_i = (G_i^-1 G_{i+1})^-1 (E_i^-1 E_{i+1}), [n-1, 4, 4].
 
-    Err_i = (G_i^-1 G_{i+1})^-1 (E_i^-1 E_{i+1}). General 4x4 inverses, for the reason given in
-    `dvlo.metrics.kitti.kitti_segment_errors`.
+    General 4x4 inverses, for the reason given in `dvlo.metrics.kitti.kitti_segment_errors`.
     """
     gt, est = np.asarray(gt, np.float64), np.asarray(est, np.float64)
     rel_gt = np.linalg.inv(gt[:-1]) @ gt[1:]  # [n-1, 4, 4]
     rel_est = np.linalg.inv(est[:-1]) @ est[1:]  # [n-1, 4, 4]
-    err = np.linalg.inv(rel_gt) @ rel_est  # [n-1, 4, 4]
+    return np.linalg.inv(rel_gt) @ rel_est  # [n-1, 4, 4]
+
+
+def rpe_errors(gt: np.ndarray, est: np.ndarray, err: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame relative pose errors: translation |t| in m and rotation angle in degrees, each [n-1].
+
+    `err`: the `frame_errors(gt, est)` if already computed.
+    """
+    err = frame_errors(gt, est) if err is None else err  # [n-1, 4, 4]
     return np.linalg.norm(err[:, :3, 3], axis=1), np.degrees(rotation_error(err[:, :3, :3]))
 
 
@@ -71,11 +78,13 @@ def rotation_vectors(R: np.ndarray) -> np.ndarray:
     return w * scale[..., None]
 
 
-def rpe_axes(gt: np.ndarray, est: np.ndarray) -> dict[str, list[float]]:
+def rpe_axes(gt: np.ndarray, est: np.ndarray, err: np.ndarray | None = None) -> dict[str, list[float]]:
     """Per-frame relative errors per camera-0 axis (x, y, z): translation in m and rotation-vector components in
-    degrees (about x: pitch, y: yaw, z: roll), each as mean and standard deviation over the frame pairs."""
-    gt, est = np.asarray(gt, np.float64), np.asarray(est, np.float64)
-    err = np.linalg.inv(np.linalg.inv(gt[:-1]) @ gt[1:]) @ (np.linalg.inv(est[:-1]) @ est[1:])  # [n-1, 4, 4]
+    degrees (about x: pitch, y: yaw, z: roll), each as mean and standard deviation over the frame pairs.
+
+    `err`: the `frame_errors(gt, est)` if already computed.
+    """
+    err = frame_errors(gt, est) if err is None else err  # [n-1, 4, 4]
     t = err[:, :3, 3]  # [n-1, 3]
     r = np.degrees(rotation_vectors(err[:, :3, :3]))  # [n-1, 3]
     return {
