@@ -11,6 +11,9 @@ What it measures, per frame, batch 1, paper config (64×1800 grid, 384×1296 ima
 - peak memory: the process's max RSS (resource.getrusage) after each run — cumulative, so later rows can only grow —
   and on CUDA the peak allocated device memory;
 - the number of parameters per module;
+- the time spent inside the Local Fusers alone (all four levels, per frame, by forward hooks): process CPU time on
+  CPU, synchronised wall time on CUDA. The fusers are a small part of the whole network, and the paper's
+  cluster-vs-attention gap is a property of the fusion step;
 - beside the wall-clock latency, the process CPU time per frame (all threads summed), which a busy shared machine
   disturbs less than wall time (with 1 thread it is the latency on an idle core).
 The five real frames are replayed forwards and backwards (0 1 2 3 4 3 2 1 0 1 …) so consecutive frames stay
@@ -56,19 +59,41 @@ def time_dvlo(cfg, calib, scans, images, order, warmup, device):
 
     torch.manual_seed(0)
     odo = Odometry(DVLO(cfg), calib, device)
+    fusing = fuser_clock(odo.model, device)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
-    times, cpu = [], []
+    times, cpu, fuse = [], [], []
     for k, i in enumerate(order):
         sync(device)
+        fusing[0] = 0.0
         t0, c0 = time.perf_counter(), time.process_time()
         odo.step(scans[i], images[i])
         sync(device)
         if k >= warmup:
             times.append(time.perf_counter() - t0)
             cpu.append(time.process_time() - c0)
+            fuse.append(fusing[0])
     gpu = torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else float("nan")
-    return np.array(times) * 1000.0, np.array(cpu) * 1000.0, gpu, odo.model
+    return np.array(times) * 1000.0, np.array(cpu) * 1000.0, np.array(fuse) * 1000.0, gpu, odo.model
+
+
+def fuser_clock(model, device) -> list[float]:
+    """A one-item list that accumulates the seconds spent inside the model's Local Fusers (none: stays 0)."""
+    clock = time.perf_counter if device.type == "cuda" else time.process_time  # CPU time resists a busy host
+    spent, start = [0.0], {}
+
+    def enter(mod, inputs):
+        sync(device)
+        start[mod] = clock()
+
+    def leave(mod, inputs, output):
+        sync(device)
+        spent[0] += clock() - start[mod]
+
+    for fuser in getattr(model, "local_fusers", []):
+        fuser.register_forward_pre_hook(enter)
+        fuser.register_forward_hook(leave)
+    return spent
 
 
 def time_kiss(scans, order, warmup):
@@ -126,13 +151,14 @@ def main(argv: list[str] | None = None) -> None:
         ("DVLO conv", dict(local_fusion="conv")),
         ("DVLO lidar-only", dict(modality="lidar-only")),
     ]:
-        ms, cpu, gpu, model = time_dvlo(PRESETS[args.config](**changes), drive.calib, scans, images, order, args.warmup,
-                                   device)
+        cfg = PRESETS[args.config](**changes)
+        ms, cpu, fuse, gpu, model = time_dvlo(cfg, drive.calib, scans, images, order, args.warmup, device)
         models[name] = model
-        rows.append((name, np.median(ms), np.percentile(ms, 90), np.median(cpu), rss_mib(), gpu))
+        fuse_ms = np.median(fuse) if hasattr(model, "local_fusers") else float("nan")
+        rows.append((name, np.median(ms), np.percentile(ms, 90), np.median(cpu), fuse_ms, rss_mib(), gpu))
     ms, cpu = time_kiss(scans, order, args.warmup)
-    rows.append(("KISS-ICP (default config)", np.median(ms), np.percentile(ms, 90), np.median(cpu), rss_mib(),
-                 float("nan")))
+    rows.append(("KISS-ICP (default config)", np.median(ms), np.percentile(ms, 90), np.median(cpu), float("nan"),
+                 rss_mib(), float("nan")))
 
     print(f"machine: {platform.machine()} {cpu_name()}, {torch.get_num_threads()} torch threads "
           f"of {__import__('os').cpu_count()} CPUs, device {device}"
@@ -141,11 +167,13 @@ def main(argv: list[str] | None = None) -> None:
           f"{len(scans)} real frames of {DRIVE} replayed; scans of {min(len(s) for s in scans)}-"
           f"{max(len(s) for s in scans)} points; process RSS before the models: {base_rss:.0f} MiB")
     print()
-    print("| method | median ms/frame | p90 ms/frame | median CPU ms/frame | peak RSS MiB (cumulative) | peak GPU MiB |")
-    print("|---|---|---|---|---|---|")
-    for name, med, p90, cpu_ms, rss, gpu in rows:
+    print("| method | median ms/frame | p90 ms/frame | median CPU ms/frame | Local Fusers ms/frame (CPU; CUDA: wall) | "
+          "peak RSS MiB (cumulative) | peak GPU MiB |")
+    print("|---|---|---|---|---|---|---|")
+    for name, med, p90, cpu_ms, fuse_ms, rss, gpu in rows:
         gpu_s = "-" if np.isnan(gpu) else f"{gpu:.0f}"
-        print(f"| {name} | {med:.1f} | {p90:.1f} | {cpu_ms:.1f} | {rss:.0f} | {gpu_s} |")
+        fuse_s = "-" if np.isnan(fuse_ms) else f"{fuse_ms:.1f}"
+        print(f"| {name} | {med:.1f} | {p90:.1f} | {cpu_ms:.1f} | {fuse_s} | {rss:.0f} | {gpu_s} |")
     print()
     print("| module | cluster | attention | conv | lidar-only |")
     print("|---|---|---|---|---|")

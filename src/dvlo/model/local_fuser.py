@@ -77,11 +77,16 @@ class RegionPartition:
         return self.fh * self.fw
 
     def split(self, x: Tensor) -> Tensor:
-        """[B, C, H, W] -> [B·R, P, C] with P = rh·rw pseudo points per region (padding pixels are zeros)."""
-        b, c = x.shape[:2]
-        x = F.pad(x, (0, self.wp - self.w, 0, self.hp - self.h))  # [B, C, hp, wp]
-        x = x.view(b, c, self.fh, self.rh, self.fw, self.rw)
-        return x.permute(0, 2, 4, 3, 5, 1).reshape(b * self.num_regions, self.rh * self.rw, c)
+        """Channels-last [B, H, W, C] -> [B·R, P, C] with P = rh·rw pseudo points per region (padding is zeros).
+
+        Channels-last, because the regroup then moves runs of rw·C contiguous floats; from [B, C, H, W] it would
+        gather single floats (this copy was most of the cluster fuser's CPU time).
+        """
+        b, c = x.shape[0], x.shape[3]
+        if (self.hp, self.wp) != (self.h, self.w):  # the default grids fold evenly: no copy for a zero pad
+            x = F.pad(x, (0, 0, 0, self.wp - self.w, 0, self.hp - self.h))  # [B, hp, wp, C]
+        x = x.view(b, self.fh, self.rh, self.fw, self.rw, c)
+        return x.permute(0, 1, 3, 2, 4, 5).reshape(b * self.num_regions, self.rh * self.rw, c)
 
     def merge(self, y: Tensor, batch: int) -> Tensor:
         """[B·R, P] -> [B, H, W] (the inverse of split for per-pseudo-point values, padding cropped)."""
@@ -90,8 +95,10 @@ class RegionPartition:
 
     def real(self, batch: int, device: torch.device) -> Tensor:
         """[B·R, P] bool: True for pseudo points that are real pixels, False for the fold padding."""
-        ones = torch.ones(1, 1, self.h, self.w, device=device)
-        return self.split(ones)[..., 0].bool().repeat(batch, 1)
+        rows = torch.arange(self.hp, device=device) < self.h  # [hp]
+        cols = torch.arange(self.wp, device=device) < self.w  # [wp]
+        inside = (rows[:, None] & cols[None, :]).view(self.fh, self.rh, self.fw, self.rw)
+        return inside.permute(0, 2, 1, 3).reshape(self.num_regions, -1).repeat(batch, 1)
 
     def region_of(self, xy: Tensor) -> Tensor:
         """Region index of continuous feature coordinates [N, 2]: the region of the nearest feature pixel."""
@@ -167,8 +174,7 @@ class ClusterLocalFuser(nn.Module):
         super().__init__()
         self.channels = channels
         self.regions = tuple(regions)  # region fold (fold_h, fold_w) of the feature map
-        # f (similarity) and v (value) as one 1×1 conv with 2C outputs. Both are linear, so applying them to the map
-        # and then sampling bilinearly equals applying them to the bilinearly sampled centre feature F_c.
+        # f (similarity) and v (value) as one 1×1 conv with 2C outputs, applied as a matrix to channels-last maps.
         self.fv = nn.Conv2d(channels, 2 * channels, kernel_size=1)
         self.alpha = nn.Parameter(torch.tensor(1.0))  # similarity scale, eq. 3 (init 1, spec §4 step 5)
         self.beta = nn.Parameter(torch.tensor(0.0))  # similarity shift, eq. 3 (init 0)
@@ -177,17 +183,20 @@ class ClusterLocalFuser(nn.Module):
     def _assign(self, img_feat: Tensor, uv: Tensor, fusable: Tensor, input_hw: tuple[int, int]) -> _Assignment:
         c = self.channels
         uv = _safe_uv(uv, fusable)
-        fv = self.fv(img_feat)  # [B, 2C, H_I, W_I]
+        w_fv, b_fv = self.fv.weight.flatten(1), self.fv.bias  # [2C, C], [2C]
         centres = _locate_centres(img_feat, uv, fusable, input_hw, self.regions)
-        fv_c = sample_at_grid(fv, uv, input_hw).permute(0, 2, 3, 1)[centres.b, centres.h, centres.w]  # [N, 2C]
-        f_c, v_c = fv_c.split(c, dim=1)  # [N, C] each
+        f_img = sample_at_grid(img_feat, uv, input_hw).permute(0, 2, 3, 1)[centres.b, centres.h, centres.w]  # [N, C]
+        # F_c is sampled first and projected after: bilinear weights sum to 1, so this equals sampling the projected
+        # map, and only the N centres are projected.
+        f_c, v_c = F.linear(f_img, w_fv, b_fv).split(c, dim=1)  # [N, C] each
+        fv = F.linear(img_feat.permute(0, 2, 3, 1), w_fv, b_fv)  # [B, H_I, W_I, 2C] channels-last
         f_pp, v_pp = centres.part.split(fv).split(c, dim=2)  # [G, P, C] each: step 1, pseudo points per region
         groups = centres.groups
         f_c = torch.cat((F.normalize(f_c, dim=1), f_c.new_zeros(1, c)))[groups.table]  # [G, K, C], dummies zero
         sim = torch.einsum("gpc,gkc->gpk", F.normalize(f_pp, dim=2), f_c)  # [G, P, K] cosine s_ij, step 4
         # Dummy slots get -inf so they never win; the argmax is over s (spec: the public code's argmax over
         # σ(αs+β) differs only when α < 0).
-        sim = sim.masked_fill_(~groups.valid[:, None, :], float("-inf"))
+        sim = sim + torch.where(groups.valid, 0.0, float("-inf"))[:, None, :]  # (adding is 8x faster than masked_fill)
         s_best, k_best = sim.max(dim=2)  # [G, P]
         assigned = centres.part.real(img_feat.shape[0], img_feat.device) & groups.valid.any(dim=1, keepdim=True)
         centre = groups.table.gather(1, k_best)  # [G, P]
@@ -196,13 +205,15 @@ class ClusterLocalFuser(nn.Module):
 
     def forward(self, img_feat: Tensor, uv: Tensor, fusable: Tensor, input_hw: tuple[int, int]) -> Tensor:
         a = self._assign(img_feat, uv, fusable, input_hw)
-        n = a.v_c.shape[0]
-        weight = torch.sigmoid(self.alpha * a.sim + self.beta)  # [G, P] σ(α s_ij + β), eq. 3
-        idx = a.centre[a.assigned]  # [A] centre of each assigned pseudo point
-        w_a = weight[a.assigned]  # [A]
-        contrib = (w_a[:, None] * a.v_pp[a.assigned]).to(a.v_c.dtype)  # [A, C] (cast: autocast mixes dtypes)
-        num = a.v_c.index_add(0, idx, contrib)  # [N, C] v(F_c) + Σ_j σ(.) v(F_pp^j)
-        den = torch.ones(n, dtype=w_a.dtype, device=w_a.device).index_add(0, idx, w_a)  # [N] X = 1 + Σ_j σ(.)
+        n, c = a.v_c.shape
+        # Every pseudo point is summed, unassigned ones with weight 0 into a dummy row N: cheaper than gathering
+        # the assigned ones, which are nearly all of them.
+        weight = torch.sigmoid(self.alpha * a.sim + self.beta) * a.assigned  # [G, P] σ(α s_ij + β), eq. 3
+        idx = torch.where(a.assigned, a.centre, n).flatten()  # [G·P] centre of each pseudo point, N if none
+        contrib = (weight[..., None] * a.v_pp).flatten(0, 1).to(a.v_c.dtype)  # [G·P, C] (cast: autocast mixes dtypes)
+        # [N, C] v(F_c) + Σ_j σ(.) v(F_pp^j), and X = 1 + Σ_j σ(.)
+        num = torch.cat((a.v_c, a.v_c.new_zeros(1, c))).index_add(0, idx, contrib)[:n]
+        den = weight.new_ones(n + 1).index_add(0, idx, weight.flatten())[:n]  # [N]
         f_l = self.proj(num / den[:, None])  # [N, C], eq. 3-4 then the final projection
         return _place(f_l, a.centres, img_feat, fusable.shape[1:])
 
@@ -248,8 +259,9 @@ class AttentionLocalFuser(nn.Module):
         groups = centres.groups
         f_c = sample_at_grid(img_feat, uv, input_hw).permute(0, 2, 3, 1)[centres.b, centres.h, centres.w]  # [N, C]
         q = torch.cat((self.q(f_c), f_c.new_zeros(1, c)))[groups.table]  # [G, K, C] (dummy queries are zeros)
-        k = centres.part.split(self.k(img_feat))  # [G, P, C]
-        v = centres.part.split(self.v(img_feat))  # [G, P, C]
+        x = img_feat.permute(0, 2, 3, 1)  # [B, H_I, W_I, C] channels-last view: the 1×1 convs as matrices
+        k = centres.part.split(F.linear(x, self.k.weight.flatten(1)))  # [G, P, C]
+        v = centres.part.split(F.linear(x, self.v.weight.flatten(1), self.v.bias))  # [G, P, C]
         g, kk, p = q.shape[0], q.shape[1], k.shape[1]
         q = q.view(g, kk, nh, c // nh).transpose(1, 2)  # [G, nh, K, hd]
         k = k.reshape(g, p, nh, c // nh).transpose(1, 2)  # [G, nh, P, hd]
