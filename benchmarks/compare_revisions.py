@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/compare_revisions.py --base 2a21c65            # paper config, 1 thread, 4 rounds
     .venv/bin/python benchmarks/compare_revisions.py --base HEAD~1 --config small --threads 2 --rounds 6
     .venv/bin/python benchmarks/compare_revisions.py --base 2a21c65 --config small --mode train   # training steps
+    .venv/bin/python benchmarks/compare_revisions.py --base HEAD~1 --mode fusers --local-fusion attention
 
 The base revision is checked out into a temporary git worktree. Each round runs one child process per tree
 (PYTHONPATH = that tree's src), base first, on the same real frames of drive 0013 (replayed 0 1 2 3 4 3 2 1 …, 3
@@ -11,6 +12,8 @@ host hits both sides alike. The table gives each tree's median over rounds of th
 time per frame (all threads summed: less disturbed by other jobs than wall time) and as wall time, and the ratio of
 this checkout to the base. It also checks that both trees predict the same poses. `--mode train` times instead one
 optimiser step (forward, loss, backward, Adam) on a batch of two pairs in training mode, and compares the losses.
+`--mode fusers` times the four Local Fusers alone (eval, no grad) on the inputs each frame gave them while it was
+streamed, and compares the sums of their outputs.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ ORDER = [0, 1, 2, 3, 4, 3, 2, 1] * 2
 WARMUP = 3
 
 
-def child(config: str, threads: int, mode: str) -> None:
+def child(config: str, threads: int, mode: str, local_fusion: str) -> None:
     """Time one tree (whichever dvlo is importable) and print one JSON line."""
     import torch
 
@@ -48,8 +51,8 @@ def child(config: str, threads: int, mode: str) -> None:
     scans = [drive.scan(i) for i in range(5)]
     images = [drive.image(i) for i in range(5)]
     torch.manual_seed(0)
-    model = DVLO(PRESETS[config]())
-    step = _stream_step(model, drive, scans, images) if mode == "stream" else _train_step(model, drive, scans, images)
+    model = DVLO(PRESETS[config](local_fusion=local_fusion))
+    step = {"stream": _stream_step, "train": _train_step, "fusers": _fuser_step}[mode](model, drive, scans, images)
     cpu, wall, outputs = [], [], []
     for n, i in enumerate(ORDER):
         c0, w0 = time.process_time(), time.perf_counter()
@@ -66,6 +69,34 @@ def _stream_step(model, drive, scans, images):
 
     odo = Odometry(model, drive.calib, "cpu")
     return lambda i: odo.step(scans[i], images[i]).tolist()
+
+
+def _fuser_step(model, drive, scans, images):
+    """The four Local Fusers on the inputs frame i gave them while streamed -> the sum of their outputs."""
+    import torch
+
+    from dvlo.odometry import Odometry
+
+    inputs, frame = {}, [0]
+
+    def keep(level: int):
+        def hook(mod, inp, out) -> None:  # returns None: a forward hook's return value would replace the output
+            inputs[(frame[0], level)] = inp
+
+        return hook
+
+    hooks = [fuser.register_forward_hook(keep(level)) for level, fuser in enumerate(model.local_fusers)]
+    odo = Odometry(model, drive.calib, "cpu")
+    for frame[0] in range(len(scans)):  # every frame is encoded once, when it arrives
+        odo.step(scans[frame[0]], images[frame[0]])
+    for h in hooks:
+        h.remove()
+
+    @torch.no_grad()
+    def step(i: int) -> float:
+        return sum(float(fuser(*inputs[(i, level)]).sum()) for level, fuser in enumerate(model.local_fusers))
+
+    return step
 
 
 def _train_step(model, drive, scans, images):
@@ -91,10 +122,11 @@ def _train_step(model, drive, scans, images):
     return step
 
 
-def run_child(tree: Path, config: str, threads: int, mode: str) -> dict:
+def run_child(tree: Path, config: str, threads: int, mode: str, local_fusion: str) -> dict:
     env = {**os.environ, "PYTHONPATH": str(tree / "src"), "OMP_NUM_THREADS": str(threads)}
     out = subprocess.run([sys.executable, __file__, "--child", "--config", config, "--threads", str(threads),
-                          "--mode", mode], env=env, capture_output=True, text=True, check=True)
+                          "--mode", mode, "--local-fusion", local_fusion], env=env, capture_output=True, text=True,
+                         check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -104,17 +136,21 @@ def main() -> None:
     ap.add_argument("--config", choices=("paper", "small"), default="paper")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--rounds", type=int, default=4)
-    ap.add_argument("--mode", choices=("stream", "train"), default="stream",
-                    help="stream: Odometry.step per frame; train: one optimiser step on a batch of 2 pairs")
+    ap.add_argument("--mode", choices=("stream", "train", "fusers"), default="stream",
+                    help="stream: Odometry.step per frame; train: one optimiser step on a batch of 2 pairs; "
+                         "fusers: the four Local Fusers alone on one frame's inputs")
+    ap.add_argument("--local-fusion", choices=("cluster", "attention", "conv"), default="cluster",
+                    help="the model's Local Fuser (default: the paper's cluster)")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        return child(args.config, args.threads, args.mode)
+        return child(args.config, args.threads, args.mode, args.local_fusion)
     if not args.base:
         ap.error("--base REVISION is required")
     from dvlo.machine import cpu_name
 
-    unit, what = ("frame", "pose") if args.mode == "stream" else ("step", "first-step loss")
+    unit, what = {"stream": ("frame", "pose"), "train": ("step", "first-step loss"),
+                  "fusers": ("frame", "output sum")}[args.mode]
     rev = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", args.base], capture_output=True,
                          text=True, check=True).stdout.strip()
     head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
@@ -129,7 +165,7 @@ def main() -> None:
             rounds = {"base": [], "this": []}
             for r in range(args.rounds):
                 for side, tree in (("base", base_tree), ("this", REPO)):
-                    rounds[side].append(run_child(tree, args.config, args.threads, args.mode))
+                    rounds[side].append(run_child(tree, args.config, args.threads, args.mode, args.local_fusion))
                 print(f"round {r + 1}/{args.rounds}: base {rounds['base'][-1]['cpu']:.1f}, this checkout "
                       f"{rounds['this'][-1]['cpu']:.1f} CPU ms/{unit}", file=sys.stderr)
         finally:
@@ -137,11 +173,14 @@ def main() -> None:
                            capture_output=True)
     # Poses: every frame. Losses: the first step only, because later steps start from weights that rounding has
     # already moved apart.
-    n = len(ORDER) if args.mode == "stream" else 1
-    diff = float(np.abs(np.array(rounds["base"][0]["outputs"][:n]) - np.array(rounds["this"][0]["outputs"][:n])).max())
+    n = 1 if args.mode == "train" else len(ORDER)
+    base_out, this_out = (np.array(rounds[side][0]["outputs"][:n]) for side in ("base", "this"))
+    diff = float(np.abs(base_out - this_out).max())
+    rel = diff / max(float(np.abs(base_out).max()), 1e-30)  # an output sum of many values needs a relative scale
     med = {s: {k: statistics.median(x[k] for x in rounds[s]) for k in ("cpu", "wall")} for s in rounds}
     print(f"machine: {platform.machine()} {cpu_name()}, {os.cpu_count()} CPUs, {args.threads} torch thread(s); "
-          f"{args.config} config, {args.mode} mode, {len(ORDER) - WARMUP} timed {unit}s after {WARMUP} warm-up, "
+          f"{args.config} config ({args.local_fusion} Local Fuser), {args.mode} mode, "
+          f"{len(ORDER) - WARMUP} timed {unit}s after {WARMUP} warm-up, "
           f"{args.rounds} rounds")
     print(f"| tree | CPU ms/{unit} per round | median CPU ms/{unit} | median wall ms/{unit} |")
     print("|---|---|---|---|")
@@ -150,7 +189,8 @@ def main() -> None:
         per_round = ", ".join(f"{x['cpu']:.1f}" for x in rounds[side])
         print(f"| {name} | {per_round} | {med[side]['cpu']:.1f} | {med[side]['wall']:.1f} |")
     print(f"this checkout / base: CPU {med['this']['cpu'] / med['base']['cpu']:.3f}, wall "
-          f"{med['this']['wall'] / med['base']['wall']:.3f}; largest {what} difference {diff:.2e}")
+          f"{med['this']['wall'] / med['base']['wall']:.3f}; largest {what} difference {diff:.2e} "
+          f"(relative to the largest base value: {rel:.1e})")
 
 
 if __name__ == "__main__":
