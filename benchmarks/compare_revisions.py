@@ -87,8 +87,9 @@ def _fuser_step(model, drive, scans, images):
 
     hooks = [fuser.register_forward_hook(keep(level)) for level, fuser in enumerate(model.local_fusers)]
     odo = Odometry(model, drive.calib, "cpu")
-    for frame[0] in range(len(scans)):  # every frame is encoded once, when it arrives
-        odo.step(scans[frame[0]], images[frame[0]])
+    for i in range(len(scans)):  # every frame is encoded once, when it arrives
+        frame[0] = i
+        odo.step(scans[i], images[i])
     for h in hooks:
         h.remove()
 

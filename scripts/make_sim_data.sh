@@ -29,7 +29,7 @@ for spec in 07:mixed 08:urban 09:tunnel 10:suburban 15:urban 16:highway 17:subur
 done
 # More training variety (run 1 overfit 00-10): stretches of the real trajectories further in, with the turns the
 # first 150 frames lack (START is a 0-based frame index).
-# Run 4 (its 3-finetune start had begun to overfit 2850 frames) added 26-29 and 33, again stretches further in.
+# Run 4 (its 3-finetune start had begun to overfit 2700 frames) added 26-29 and 33, again stretches further in.
 replay() {  # replay ROOT SEQ SOURCE START PRESET SEED
   if [ ! -f "$1/poses/$2.txt" ]; then
     slice=$(mktemp)
