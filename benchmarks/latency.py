@@ -12,8 +12,9 @@ What it measures, per frame, batch 1, paper config (64×1800 grid, 384×1296 ima
   and on CUDA the peak allocated device memory;
 - the number of parameters per module;
 - the time spent inside the Local Fusers alone (all four levels, per frame, by forward hooks): process CPU time on
-  CPU, synchronised wall time on CUDA. The fusers are a small part of the whole network, and the paper's
-  cluster-vs-attention gap is a property of the fusion step;
+  CPU, CUDA events on CUDA (they do not synchronise, so the frame's own latency is timed as without the hooks).
+  The fusers are a small part of the whole network, and the paper's cluster-vs-attention gap is a property of the
+  fusion step;
 - beside the wall-clock latency, the process CPU time per frame (all threads summed), which a busy shared machine
   disturbs less than wall time (with 1 thread it is the latency on an idle core).
 The five real frames are replayed forwards and backwards (0 1 2 3 4 3 2 1 0 1 …) so consecutive frames stay
@@ -59,41 +60,53 @@ def time_dvlo(cfg, calib, scans, images, order, warmup, device):
 
     torch.manual_seed(0)
     odo = Odometry(DVLO(cfg), calib, device)
-    fusing = fuser_clock(odo.model, device)
+    fusing = FuserClock(odo.model, device)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     times, cpu, fuse = [], [], []
     for k, i in enumerate(order):
         sync(device)
-        fusing[0] = 0.0
         t0, c0 = time.perf_counter(), time.process_time()
         odo.step(scans[i], images[i])
         sync(device)
+        fuse_ms = fusing.take_ms()  # after the sync: CUDA events are complete
         if k >= warmup:
             times.append(time.perf_counter() - t0)
             cpu.append(time.process_time() - c0)
-            fuse.append(fusing[0])
+            fuse.append(fuse_ms)
     gpu = torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else float("nan")
-    return np.array(times) * 1000.0, np.array(cpu) * 1000.0, np.array(fuse) * 1000.0, gpu, odo.model
+    return np.array(times) * 1000.0, np.array(cpu) * 1000.0, np.array(fuse), gpu, odo.model
 
 
-def fuser_clock(model, device) -> list[float]:
-    """A one-item list that accumulates the seconds spent inside the model's Local Fusers (none: stays 0)."""
-    clock = time.perf_counter if device.type == "cuda" else time.process_time  # CPU time resists a busy host
-    spent, start = [0.0], {}
+class FuserClock:
+    """The time spent inside a model's Local Fusers (none: 0). CPU: process CPU time. CUDA: events recorded on the
+    stream, read after the caller's synchronisation, so the hooks add no synchronisation of their own."""
 
-    def enter(mod, inputs):
-        sync(device)
-        start[mod] = clock()
+    def __init__(self, model, device) -> None:
+        self.cuda = device.type == "cuda"
+        self.spans: list[list] = []  # [start, end] of each fuser call since the last take_ms (fusers do not nest)
+        for fuser in getattr(model, "local_fusers", []):
+            fuser.register_forward_pre_hook(self._enter)
+            fuser.register_forward_hook(self._leave)
 
-    def leave(mod, inputs, output):
-        sync(device)
-        spent[0] += clock() - start[mod]
+    def _enter(self, mod, inputs) -> None:
+        self.spans.append([self._stamp(), None])
 
-    for fuser in getattr(model, "local_fusers", []):
-        fuser.register_forward_pre_hook(enter)
-        fuser.register_forward_hook(leave)
-    return spent
+    def _leave(self, mod, inputs, output) -> None:  # None: a forward hook's return value would replace the output
+        self.spans[-1][1] = self._stamp()
+
+    def _stamp(self):
+        if self.cuda:
+            event = torch.cuda.Event(enable_timing=True)
+            event.record()
+            return event
+        return time.process_time()
+
+    def take_ms(self) -> float:
+        """Milliseconds inside the fusers since the last call; on CUDA, call it after a synchronisation."""
+        ms = sum(start.elapsed_time(end) if self.cuda else 1000.0 * (end - start) for start, end in self.spans)
+        self.spans.clear()
+        return ms
 
 
 def time_kiss(scans, order, warmup):
@@ -167,8 +180,8 @@ def main(argv: list[str] | None = None) -> None:
           f"{len(scans)} real frames of {DRIVE} replayed; scans of {min(len(s) for s in scans)}-"
           f"{max(len(s) for s in scans)} points; process RSS before the models: {base_rss:.0f} MiB")
     print()
-    print("| method | median ms/frame | p90 ms/frame | median CPU ms/frame | Local Fusers ms/frame (CPU; CUDA: wall) | "
-          "peak RSS MiB (cumulative) | peak GPU MiB |")
+    print("| method | median ms/frame | p90 ms/frame | median CPU ms/frame | "
+          "Local Fusers ms/frame (CPU time; CUDA: events) | peak RSS MiB (cumulative) | peak GPU MiB |")
     print("|---|---|---|---|---|---|---|")
     for name, med, p90, cpu_ms, fuse_ms, rss, gpu in rows:
         gpu_s = "-" if np.isnan(gpu) else f"{gpu:.0f}"
