@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from dvlo.data.pairs import AugmentConfig, OdometryPairs, sample_augmentation, transform
+from dvlo.data.pairs import AugmentConfig, OdometryPairs, PairingConfig, sample_augmentation, transform
 from test_kitti_io import CALIB
 
 
@@ -100,3 +100,24 @@ def test_augmentation_ranges():
     assert np.abs(eul[:, 2]).max() <= 0.1 * np.pi / 4 + 1e-9
     assert np.abs(Ts[:, :3, 3]).max(0) == pytest.approx([1.0, 0.2, 0.15], abs=1e-9)  # clipping bites
     assert Ts[:, 0, 3].std() == pytest.approx(0.5, rel=0.15)
+
+
+def test_wider_gaps_and_reversal_keep_ground_truth_consistent():
+    seq = FakeSequence(n=40)
+    plain = OdometryPairs([seq])
+    wide = OdometryPairs([seq], pairing=PairingConfig(max_gap=3, reverse_probability=0.5), seed=3)
+    gaps, reversed_ = set(), 0
+    for k in range(1, len(seq)):
+        s = wide[k]
+        assert _residual(s) < 1e-4  # T_gt maps the source's points onto the target's, whichever order
+        np.testing.assert_array_equal(s.xyz1, seq.scan(s.index)[:, :3])
+        np.testing.assert_array_equal(s.xyz2, seq.scan(s.target_index)[:, :3])
+        gaps.add(abs(s.index - s.target_index))
+        reversed_ += s.index < s.target_index
+        np.testing.assert_array_equal(wide[k].T_gt, s.T_gt)  # reproducible within an epoch
+        p = plain[k]
+        assert (p.index, p.target_index) == (k, k - 1)  # the paper's pairs by default
+    assert gaps == {1, 2, 3}
+    assert 0.3 < reversed_ / (len(seq) - 1) < 0.7
+    with pytest.raises(ValueError):
+        PairingConfig(max_gap=0)

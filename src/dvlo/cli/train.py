@@ -60,12 +60,16 @@ def train_cmd(
     no_augment: bool = typer.Option(False, "--no-augment", help="Turn off the paper's rigid augmentation."),
     augment_prob: float = typer.Option(1.0, "--augment-prob", min=0.0, max=1.0,
                                        help="Fraction of pairs augmented (paper: 1; images are never augmented)."),
+    max_gap: int = typer.Option(1, "--max-gap", min=1, help="Pair frame i with i-g, g uniform in 1..this "
+                                "(paper: 1). Points and images move together."),
+    reverse_prob: float = typer.Option(0.0, "--reverse-prob", min=0.0, max=1.0,
+                                       help="Fraction of pairs swapped in time (paper: 0)."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
 ) -> None:
     """Train on pairs (i, i-1) with the paper's loss, augmentation and optimiser; checkpoint every epoch."""
     import json
 
-    from dvlo.data.pairs import AugmentConfig
+    from dvlo.data.pairs import AugmentConfig, PairingConfig
     from dvlo.errors import DvloInputError
     from dvlo.train.config import OptimConfig, TrainConfig
     from dvlo.train.trainer import Trainer
@@ -84,6 +88,7 @@ def train_cmd(
             init=None if init is None else str(init), max_steps=max_steps, max_minutes=max_minutes,
             checkpoint_every_steps=checkpoint_every, log_every_steps=log_every,
             augment=AugmentConfig(enabled=not no_augment, probability=augment_prob),
+            pairing=PairingConfig(max_gap=max_gap, reverse_probability=reverse_prob),
             optim=OptimConfig(lr=lr, lr_step_epochs=lr_step_epochs),
         )
     if resume:  # a resumed run may get a new time or step budget, and its data may have moved

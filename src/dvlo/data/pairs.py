@@ -2,7 +2,8 @@
 augmentation (spec architecture.md §7).
 
 Convention: frame i is f1 (the source), frame i−1 is f2 (the target); `T_gt` maps LiDAR points of frame i into
-LiDAR frame i−1: T_gt = Tr⁻¹ (P_{i−1}⁻¹ P_i) Tr. Frame 0 pairs with itself at the identity.
+LiDAR frame i−1: T_gt = Tr⁻¹ (P_{i−1}⁻¹ P_i) Tr. Frame 0 pairs with itself at the identity. `PairingConfig` can
+widen the pairs to (i, i−g) and swap their order; both keep the points and the images consistent.
 """
 
 from __future__ import annotations
@@ -33,6 +34,30 @@ class AugmentConfig:
     probability: float = 1.0
 
 
+@dataclass(frozen=True)
+class PairingConfig:
+    """Which frames form a pair. The paper pairs consecutive frames (gap 1, never reversed).
+
+    Not in the paper: a gap g drawn uniformly from 1..max_gap pairs frame i with i−g, and with probability
+    reverse_probability the pair is swapped (frame i−g becomes the source). Both move the points and the images
+    together, so unlike the rigid augmentation the camera's motion cue still agrees with the target; they widen
+    the range of motions (speeds up to max_gap times the recorded ones, driving backwards) that the network sees.
+    With the paper's pairs a small training set let the network recall each kind of scene's speed instead of
+    measuring the motion (benchmarks/motion_probe.py shows which a checkpoint does; MODEL_CARD.md).
+    """
+
+    max_gap: int = 1
+    reverse_probability: float = 0.0
+
+    def __post_init__(self):
+        if self.max_gap < 1 or not 0.0 <= self.reverse_probability <= 1.0:
+            raise ValueError(f"pairing needs max_gap >= 1 and 0 <= reverse_probability <= 1, got {self}")
+
+    @property
+    def enabled(self) -> bool:
+        return self.max_gap > 1 or self.reverse_probability > 0.0
+
+
 def sample_augmentation(rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
     """A random 4x4 rigid transform, rotation composed as R = Rx·Ry·Rz (spec §7)."""
     rp = np.clip(rng.normal(0.0, cfg.roll_pitch_sigma, 2), -cfg.roll_pitch_clip, cfg.roll_pitch_clip) * np.pi / 4
@@ -60,7 +85,8 @@ class PairSample:
     calib: Calib  # the sequence's calibration (P2, Tr)
     T_gt: np.ndarray  # [4, 4] float64, maps f1 points into f2's frame
     sequence: str = ""
-    index: int = 0  # i
+    index: int = 0  # the frame of f1: i for the paper's pairs
+    target_index: int = 0  # the frame of f2: i−1 for the paper's pairs
     meta: dict = field(default_factory=dict)
 
 
@@ -72,6 +98,7 @@ class OdometryPairs:
         sequences: list[KittiOdometrySequence],
         augment: AugmentConfig | None = None,
         seed: int = 0,
+        pairing: PairingConfig | None = None,
     ):
         for seq in sequences:
             if seq.poses is None:
@@ -79,27 +106,37 @@ class OdometryPairs:
         self.sequences = sequences
         self.augment = augment if augment is not None and augment.enabled else None
         self.seed = seed
+        self.pairing = pairing if pairing is not None and pairing.enabled else None
         self.epoch = 0  # set by the trainer so augmentation differs per epoch yet stays reproducible
         self.index = [(s, i) for s, seq in enumerate(sequences) for i in range(len(seq))]
 
     def __len__(self) -> int:
         return len(self.index)
 
-    def ground_truth(self, s: int, i: int) -> np.ndarray:
+    def ground_truth(self, s: int, i: int, j: int) -> np.ndarray:
+        """Maps LiDAR points of frame i into LiDAR frame j of sequence s."""
         seq = self.sequences[s]
-        j = max(i - 1, 0)
         T_cam = np.linalg.inv(seq.poses[j]) @ seq.poses[i]
         return seq.calib.cam_to_lidar(T_cam)
 
-    def __getitem__(self, k: int) -> PairSample:
+    def frames(self, k: int) -> tuple[int, int, int]:
+        """(sequence, source frame, target frame) of sample k."""
         s, i = self.index[k]
+        if self.pairing is None:
+            return s, i, max(i - 1, 0)
+        # Its own generator, not the augmentation's, so that the rigid augmentations stay what they were.
+        rng = np.random.default_rng((self.seed, self.epoch, k, 1))
+        j = max(i - int(rng.integers(1, self.pairing.max_gap + 1)), 0)
+        return (s, j, i) if rng.random() < self.pairing.reverse_probability else (s, i, j)
+
+    def __getitem__(self, k: int) -> PairSample:
+        s, i, j = self.frames(k)
         seq = self.sequences[s]
-        j = max(i - 1, 0)
         xyz1 = seq.scan(i)[:, :3]
         xyz2 = xyz1 if j == i else seq.scan(j)[:, :3]
         image1 = seq.image(i)
         image2 = image1 if j == i else seq.image(j)
-        T_gt = self.ground_truth(s, i)
+        T_gt = self.ground_truth(s, i, j)
         a1, a2 = xyz1, xyz2
         aug1, aug2 = np.eye(4), np.eye(4)
         if self.augment is not None:
@@ -127,4 +164,5 @@ class OdometryPairs:
             T_gt=T_gt,
             sequence=seq.name,
             index=i,
+            target_index=j,
         )

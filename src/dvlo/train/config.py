@@ -9,7 +9,7 @@ from pydantic import BaseModel, Field
 
 from dvlo.errors import DvloInputError
 
-from dvlo.data.pairs import AugmentConfig
+from dvlo.data.pairs import AugmentConfig, PairingConfig
 
 
 class OptimConfig(BaseModel):
@@ -42,6 +42,7 @@ class TrainConfig(BaseModel):
     # equal `model`. Recorded here so config.json says where a run's weights came from.
     init: str | None = None
     augment: AugmentConfig = AugmentConfig()
+    pairing: PairingConfig = PairingConfig()  # the paper's consecutive pairs; wider gaps and reversal are options
     optim: OptimConfig = OptimConfig()
     max_steps: int | None = None  # stop after this many optimiser steps in total (CPU budgets)
     max_minutes: float | None = None  # stop cleanly, with a checkpoint, after this much wall time
