@@ -61,7 +61,7 @@ def _val_steps(run_dir):
 def test_step_limit_on_an_epochs_last_step_still_validates_it(raw_root, tmp_path, run_cli, one_thread):
     # 2 steps per epoch: --max-steps 2 ends exactly at the end of epoch 0, which must be validated (and can give
     # best.pt) before the run stops, and the resumed run must not validate it twice. It also trains on the wider
-    # pairs (tests/test_pairs.py checks them), which the run folder records and the resumed run keeps.
+    # pairs (tests/test_pairs.py checks them), which the run folder records for the resumed run to read back.
     _train(run_cli, raw_root, tmp_path / "c", "--max-steps", "2", "--max-gap", "2", "--reverse-prob", "0.5")
     assert '"max_gap": 2' in (tmp_path / "c" / "config.json").read_text()
     assert _val_steps(tmp_path / "c") == [2]
