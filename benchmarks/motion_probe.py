@@ -31,12 +31,15 @@ def probe(model, seq, every: int, device: str) -> dict[str, np.ndarray]:
     pairs = OdometryPairs([seq])  # for its ground truth of any two frames
     out: dict[str, list] = {k: [] for k in KINDS}
     for i in range(2, len(seq), every):
+        # Frames i, i−1, i−2 are read and encoded once each; the four pairs only re-run the pose estimation.
+        with torch.no_grad():
+            enc = {k: model.encode(batch_frames([seq.scan(k)[:, :3]], [seq.image(k)], [seq.calib],
+                                                model.config).to(device))
+                   for k in (i, i - 1, i - 2)}
         for kind, (a, b) in KINDS.items():
             src, dst = i + a, i + b
-            f1, f2 = (batch_frames([seq.scan(k)[:, :3]], [seq.image(k)], [seq.calib], model.config).to(device)
-                      for k in (src, dst))
             with torch.no_grad():
-                T = model(f1, f2).matrix.double().cpu().numpy()[0]
+                T = model.estimate(enc[src], enc[dst]).matrix.double().cpu().numpy()[0]
             T_gt = pairs.ground_truth(0, src, dst)
             out[kind].append((T_gt[0, 3], T[0, 3], np.linalg.norm(T[:3, 3] - T_gt[:3, 3])))
     return {k: np.asarray(v) for k, v in out.items()}
