@@ -10,6 +10,7 @@ What it measures, per frame, batch 1, paper config (64×1800 grid, 384×1296 ima
 - KISS-ICP (`kiss_icp.kiss_icp.KissICP`, default config) on the same scans;
 - peak memory: the process's max RSS (resource.getrusage) after each run — cumulative, so later rows can only grow —
   and on CUDA the peak allocated device memory;
+- the cluster network again with the early exit at l1 (`--finest-level 1`: no l0 refinement, a speed option);
 - the number of parameters per module;
 - the time spent inside the Local Fusers alone (all four levels, per frame, by forward hooks): process CPU time on
   CPU, CUDA events on CUDA (they do not synchronise, so the frame's own latency is timed as without the hooks).
@@ -54,12 +55,12 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)  # a CPU-GPU sync point: without it we would time the kernel launches only
 
 
-def time_dvlo(cfg, calib, scans, images, order, warmup, device):
+def time_dvlo(cfg, calib, scans, images, order, warmup, device, finest_level=0):
     from dvlo.model import DVLO
     from dvlo.odometry import Odometry
 
     torch.manual_seed(0)
-    odo = Odometry(DVLO(cfg), calib, device)
+    odo = Odometry(DVLO(cfg), calib, device, finest_level)
     fusing = FuserClock(odo.model, device)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
@@ -158,15 +159,17 @@ def main(argv: list[str] | None = None) -> None:
 
     rows = []
     models = {}
-    for name, changes in [
-        (f"DVLO cluster ({args.config})", dict(local_fusion="cluster")),
-        ("DVLO attention", dict(local_fusion="attention")),
-        ("DVLO conv", dict(local_fusion="conv")),
-        ("DVLO lidar-only", dict(modality="lidar-only")),
+    for name, changes, finest in [
+        (f"DVLO cluster ({args.config})", dict(local_fusion="cluster"), 0),
+        ("DVLO attention", dict(local_fusion="attention"), 0),
+        ("DVLO conv", dict(local_fusion="conv"), 0),
+        ("DVLO lidar-only", dict(modality="lidar-only"), 0),
+        ("DVLO cluster, exit at l1 (--finest-level 1)", dict(local_fusion="cluster"), 1),
     ]:
         cfg = PRESETS[args.config](**changes)
-        ms, cpu, fuse, gpu, model = time_dvlo(cfg, drive.calib, scans, images, order, args.warmup, device)
-        models[name] = model
+        ms, cpu, fuse, gpu, model = time_dvlo(cfg, drive.calib, scans, images, order, args.warmup, device, finest)
+        if not finest:  # the early exit runs the same model: no column of its own in the parameter table
+            models[name] = model
         fuse_ms = np.median(fuse) if hasattr(model, "local_fusers") else float("nan")
         rows.append((name, np.median(ms), np.percentile(ms, 90), np.median(cpu), fuse_ms, rss_mib(), gpu))
     ms, cpu = time_kiss(scans, order, args.warmup)

@@ -152,6 +152,21 @@ def test_cylindrical_columns_and_rows():
     assert v_lit.tolist() == [63] + list(range(63, 0, -1))
 
 
+def test_planar_coordinates_match_norm_and_keep_the_wrap():
+    from dvlo.geometry import coordinates
+
+    g = torch.Generator().manual_seed(0)
+    xyz = torch.randn(2, 1000, 3, generator=g) * 20
+    x, y, z, r = coordinates(xyz)
+    assert all(c.is_contiguous() and c.shape == (2, 1000) for c in (x, y, z, r))
+    assert torch.equal(torch.stack((x, y, z), -1), xyz)
+    torch.testing.assert_close(r, xyz.norm(dim=-1), rtol=2e-7, atol=0)
+    # Straight behind (atan2 = ±π, or just under π in float32) lands in column 0 or W − 1, never outside.
+    behind = torch.tensor([[-10.0, 0.0, 0.0], [-10.0, -1e-7, 0.0], [-10.0, 1e-7, 0.0]])
+    _, u = cylindrical_pixels(behind, CylindricalGrid())
+    assert set(u.tolist()) <= {0, 1799}
+
+
 def test_nearest_point_wins_deterministically():
     grid = CylindricalGrid(height=4, width=8)
     far = torch.tensor([20.0, 0.0, 0.0])

@@ -50,3 +50,18 @@ def test_small_config_sees_the_whole_image():
     full = batch_frames([scan], [image], CALIB, DVLOConfig.paper())
     assert full.image_hw[0].tolist() == [376, 1241]
     torch.testing.assert_close(full.P2[0].double(), torch.as_tensor(CALIB.P2), rtol=1e-6, atol=1e-4)
+
+
+def test_normalisation_table_gives_the_formula_exactly():
+    from dvlo.model.inputs import IMAGENET_MEAN, IMAGENET_STD, normalise_image
+
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 256, (7, 11, 3), dtype=np.uint8)
+    image[0, :3] = [[0, 0, 0], [255, 255, 255], [1, 128, 254]]  # both ends of the table
+    x = torch.as_tensor(image).permute(2, 0, 1).float() / 255.0
+    want = (x - torch.tensor(IMAGENET_MEAN).view(3, 1, 1)) / torch.tensor(IMAGENET_STD).view(3, 1, 1)
+    got = normalise_image(image)
+    assert got.shape == (3, 7, 11) and got.dtype == torch.float32
+    assert torch.equal(got, want)
+    image.flags.writeable = False  # read-only input (numpy views of decoded PNGs) works too
+    assert torch.equal(normalise_image(image), want)

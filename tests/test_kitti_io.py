@@ -99,6 +99,26 @@ def test_inspect_prints_a_summary(sequence_root, run_cli):
     assert 65 < fill < 80
 
 
+def test_odometry_cli_writes_one_pose_per_frame_and_evaluates(sequence_root, run_cli, tmp_path, one_thread):
+    """`dvlo odometry` with the shipped checkpoint, and with the early exit at l1 (a speed option)."""
+    import json
+
+    trajectories = []
+    for level in (0, 1):
+        out = tmp_path / f"l{level}"
+        r = run_cli("odometry", "--data", sequence_root, "--sequence", "00", "--out", out, "--finest-level", level)
+        assert r.code == 0, r.err
+        poses = read_kitti_poses(out / "00.txt")
+        assert poses.shape == (5, 4, 4) and np.allclose(poses[0], np.eye(4))
+        timing = json.loads((out / "timing.json").read_text())
+        assert {"ms_per_frame_median", "ms_per_frame_p90", "device", "threads"} <= timing.keys()
+        assert (out / "metrics.json").is_file() and (out / "00.png").is_file()  # GT exists: evaluated
+        trajectories.append(poses)
+    assert not np.allclose(trajectories[0], trajectories[1])  # the l1 exit really skips the l0 refinement
+    r = run_cli("odometry", "--data", sequence_root, "--sequence", "00", "--out", tmp_path / "x", "--finest-level", 4)
+    assert r.code == 2 and "--finest-level" in r.err
+
+
 # --- bad input: one line naming the file and the problem, exit 2 ------------------------------------------
 
 

@@ -71,6 +71,14 @@ def test_small_preset_batch_of_different_sizes(drive):
         check_levels(f1, 2, cfg.level_hw, (8, 16, 32, 64))
         out = model.estimate(f1, model.encode(tgt))
     assert out.matrix.shape == (2, 4, 4) and torch.isfinite(out.matrix).all()
+    # The early exit (a speed option) returns the same coarser poses, and its prediction is level 1's.
+    with torch.no_grad():
+        early = model.estimate(f1, model.encode(tgt), finest_level=1)
+    assert len(early.quats) == len(early.trans) == 3
+    for a, b in zip(early.quats + early.trans, out.quats[1:] + out.trans[1:]):
+        torch.testing.assert_close(a, b)
+    with pytest.raises(ValueError, match="finest_level"):
+        model.estimate(f1, f1, finest_level=4)
     # the radius filter is a config value: with no filter more pixels are filled
     near = range_image_inputs(src, cfg).valid.sum()
     far = range_image_inputs(src, cfg.replace(max_radius_xy=None)).valid.sum()

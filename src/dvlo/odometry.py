@@ -40,8 +40,11 @@ def lidar_to_cam0_poses(poses_lidar: np.ndarray, calib: Calib) -> np.ndarray:
 class Odometry:
     """Frame-by-frame DVLO. Holds the previous frame's encoding and the chained poses."""
 
-    def __init__(self, model: DVLO, calib: Calib, device: torch.device | str = "cpu"):
+    def __init__(self, model: DVLO, calib: Calib, device: torch.device | str = "cpu", finest_level: int = 0):
+        if not 0 <= finest_level <= 3:
+            raise ValueError(f"finest_level must be 0..3, not {finest_level}")
         self.device = torch.device(device)
+        self.finest_level = finest_level  # > 0: stop the refinement early, for speed (see `DVLO.estimate`)
         self.model = model.to(self.device).eval()
         self.calib = calib
         self.config: DVLOConfig = model.config
@@ -55,15 +58,17 @@ class Odometry:
         calib: str | Path | Calib = "calib.txt",
         device: torch.device | str = "cpu",
         config: DVLOConfig | None = None,
+        finest_level: int = 0,
     ) -> "Odometry":
         """Load a trained model (`path`), or build a freshly initialised one (`path=None`, paper config unless
-        `config` is given). With both, the checkpoint must have been trained with `config`."""
+        `config` is given). With both, the checkpoint must have been trained with `config`. `finest_level` 1 skips
+        the l0 refinement (faster, see `DVLO.estimate`); 0 is the paper's network."""
         calib = calib if isinstance(calib, Calib) else read_calib(calib)
         if path is None:
             model = DVLO(config if config is not None else DVLOConfig.paper())
         else:
             model, _ = load_checkpoint(path, expected_config=config, device=device)
-        return cls(model, calib, device)
+        return cls(model, calib, device, finest_level)
 
     def reset(self) -> None:
         """Start a new trajectory: the next step returns the identity again."""
@@ -80,7 +85,7 @@ class Odometry:
             if self._prev is None:
                 pose = np.eye(4)
             else:
-                T = self.model.estimate(feat, self._prev).matrix[0]  # frame i -> frame i−1
+                T = self.model.estimate(feat, self._prev, self.finest_level).matrix[0]  # frame i -> frame i−1
                 pose = self._poses[-1] @ T.double().cpu().numpy()
         self._prev = feat
         self._poses.append(pose)

@@ -45,8 +45,9 @@ class OdometryRun:
         }
 
 
-def make_odometry(method: str, calib: Calib, checkpoint: str | Path | None = None, device: str = "cpu"):
-    """A streaming odometry with `.step(scan, image) -> 4x4 LiDAR pose in frame 0`."""
+def make_odometry(method: str, calib: Calib, checkpoint: str | Path | None = None, device: str = "cpu",
+                  finest_level: int = 0):
+    """A streaming odometry with `.step(scan, image) -> 4x4 LiDAR pose in frame 0` (`finest_level`: DVLO only)."""
     if method == "kiss-icp":
         from dvlo.baselines.kiss_icp import KissIcpOdometry
 
@@ -54,7 +55,7 @@ def make_odometry(method: str, calib: Calib, checkpoint: str | Path | None = Non
     if method == "dvlo":
         from dvlo.odometry import Odometry
 
-        return Odometry.from_checkpoint(checkpoint, calib=calib, device=device)
+        return Odometry.from_checkpoint(checkpoint, calib=calib, device=device, finest_level=finest_level)
     raise ValueError(f"unknown method {method!r}")
 
 

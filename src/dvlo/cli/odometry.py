@@ -27,6 +27,10 @@ def odometry_cmd(
     method: str = typer.Option("dvlo", "--method", help="dvlo or kiss-icp."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
     frames: int = typer.Option(None, "--frames", help="Only the first N frames."),
+    finest_level: int = typer.Option(
+        0, "--finest-level", min=0, max=3,
+        help="DVLO: stop the pose refinement at this level (0: the paper's; 1 skips the l0 refinement, faster).",
+    ),
 ) -> None:
     """Stream a sequence through the odometry, write DIR/XX.txt and DIR/timing.json, evaluate against GT."""
     from dvlo.data.kitti import KittiOdometrySequence
@@ -41,7 +45,7 @@ def odometry_cmd(
         from dvlo.checkpoint import shipped_checkpoint
 
         checkpoint = shipped_checkpoint()
-    odo = make_odometry(method, seq.calib, checkpoint, device)
+    odo = make_odometry(method, seq.calib, checkpoint, device, finest_level)
     run = run_sequence(seq, odo, method, device, frames)  # run
     path = write_run(run, out)  # write poses
     timing = run.timing()

@@ -3,6 +3,7 @@
 from dvlo.geometry.projection import (
     CylindricalGrid,
     FusionBox,
+    coordinates,
     cylindrical_index,
     cylindrical_pixels,
     fusion_mask,
@@ -31,6 +32,7 @@ __all__ = [
     "CylindricalGrid",
     "FusionBox",
     "compose_qt",
+    "coordinates",
     "cylindrical_index",
     "cylindrical_pixels",
     "fusion_mask",

@@ -30,12 +30,27 @@ class CylindricalGrid:
         return CylindricalGrid(height, width, self.fov_up_deg, self.fov_down_deg, self.row_mode)
 
 
+def coordinates(xyz: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """x, y, z and range r of `[..., N, 3]` points, each a contiguous `[..., N]`.
+
+    One copy into planar form first: elementwise math on the interleaved rows of an [N, 3] array does not
+    vectorise (profiled, 115k points, one thread: atan2 2.1 ms strided vs 0.26 ms contiguous; the range 1.5 ms by
+    `norm(dim=-1)` vs 0.2 ms). r is sqrt(x² + y² + z²), equal to `norm` within 1 ulp.
+    """
+    x, y, z = xyz.movedim(-1, 0).contiguous()  # [..., N] each
+    return x, y, z, (x * x + y * y + z * z).sqrt()
+
+
 def cylindrical_pixels(xyz: Tensor, grid: CylindricalGrid) -> tuple[Tensor, Tensor]:
     """Row and column of each point: `[..., N, 3]` -> (v `[..., N]`, u `[..., N]`), int64, inside the grid."""
-    x, y, z = xyz.unbind(-1)
-    r = xyz.norm(dim=-1).clamp_min(1e-8)
+    return _pixels(*coordinates(xyz), grid)
+
+
+def _pixels(x: Tensor, y: Tensor, z: Tensor, r: Tensor, grid: CylindricalGrid) -> tuple[Tensor, Tensor]:
+    r = r.clamp_min(1e-8)
     # Column: u = floor((π − atan2(y, x)) / (2π/W)); forward (+x) lands at W/2. atan2 = −π gives u = W: wrap it.
-    u = torch.floor((math.pi - torch.atan2(y, x)) / (2 * math.pi / grid.width)).long() % grid.width
+    # (The wrap is a float remainder: int64 `%` does not vectorise and took 1.3 ms for 115k points.)
+    u = torch.floor((math.pi - torch.atan2(y, x)) / (2 * math.pi / grid.width)).remainder_(grid.width).long()
     fov = math.radians(grid.fov_up_deg - grid.fov_down_deg)
     step = fov / (grid.height - 1)
     beam = torch.floor((torch.asin((z / r).clamp(-1.0, 1.0)) - math.radians(grid.fov_down_deg)) / step).long()
@@ -53,9 +68,10 @@ def cylindrical_index(xyz: Tensor, valid: Tensor, grid: CylindricalGrid) -> Tens
     """
     B, N, _ = xyz.shape
     HW = grid.height * grid.width
-    v, u = cylindrical_pixels(xyz, grid)
+    x, y, z, r = coordinates(xyz.detach())  # the pixel choice is discrete: no gradient through it
+    v, u = _pixels(x, y, z, r, grid)
     pix = v * grid.width + u  # [B, N]
-    rng = torch.where(valid, xyz.norm(dim=-1), torch.full_like(xyz[..., 0], math.inf))
+    rng = torch.where(valid, r, math.inf)
     # 1) nearest range per pixel.
     best_rng = torch.full((B, HW), math.inf, dtype=rng.dtype, device=rng.device)
     best_rng = best_rng.scatter_reduce(1, pix, rng, reduce="amin", include_self=True)

@@ -31,14 +31,15 @@ from dvlo.model.warping import compose_refinement, warp_level
 
 @dataclass
 class PoseOutput:
-    """The four pose estimates, finest first: index 0 is l0 (the prediction), 3 is the coarse l3 pose."""
+    """The pose estimates, finest first: index 0 is l0 (the prediction), 3 the coarse l3 pose. After an early exit
+    (`DVLO.estimate(finest_level=l)`) there are 4 − l of them and index 0 is level l."""
 
     quats: list[Tensor]  # 4 × [B, 4] unit quaternions (w, x, y, z)
     trans: list[Tensor]  # 4 × [B, 3] m
 
     @property
     def matrix(self) -> Tensor:
-        """The l0 prediction as `[B, 4, 4]`: maps LiDAR points of frame i into frame i−1."""
+        """The finest prediction as `[B, 4, 4]`: maps LiDAR points of frame i into frame i−1."""
         return se3_from_qt(self.quats[0], self.trans[0])
 
 
@@ -133,14 +134,24 @@ class DVLO(nn.Module):
             xyz, valid, feat = level.xyz, level.valid, level.feat  # F_G feeds the next level
         return levels
 
-    def estimate(self, f1: list[PointLevel], f2: list[PointLevel]) -> PoseOutput:
-        """Pose of f1 (frame i) in f2 (frame i−1) from their encodings (spec §6)."""
+    def estimate(self, f1: list[PointLevel], f2: list[PointLevel], finest_level: int = 0) -> PoseOutput:
+        """Pose of f1 (frame i) in f2 (frame i−1) from their encodings (spec §6).
+
+        `finest_level` > 0 stops the refinement early (an inference-time speed option, not the paper's): the
+        output then holds levels finest_level..3 and `matrix` is the pose of level `finest_level`. Every level's
+        pose is trained by the multi-level loss, so the early exit needs no retraining; the l0 refinement is about
+        half the paper network's CPU time (README, latency).
+        """
+        if not 0 <= finest_level <= 3:
+            raise ValueError(f"finest_level must be 0..3, not {finest_level}")
         cost = self.cost_volume(f1[2], f2[2])  # cost volume at l2, no warp: [B, 64, H2, W2]
         coarse = self.coarse_embedding(f1[2].xyz, f1[2].valid, cost)  # E at l3 on f1's unwarped l3 grid
         mask = self.coarse_mask(torch.cat((f1[3].feat, coarse.feat), 1))  # [B, 64, H3, W3] logits
         q, t = self.coarse_head(weighted_embedding(coarse.feat, mask, coarse.valid))  # coarse pose at l3
         quats, trans = [q], [t]
         for level, refine in zip((2, 1, 0), self.refinement):  # refinement l2 -> l1 -> l0
+            if level < finest_level:
+                break
             q, t, coarse, mask = refine(f1[level], f2[level], coarse, mask, q, t)
             quats.insert(0, q)
             trans.insert(0, t)
