@@ -7,7 +7,8 @@ Every `--every`-th frame i of each sequence is paired four ways: with i−1 (wha
 the motion), reversed (i−1 as the source: the motion negated) and with itself (no motion). A network that
 measures the motion predicts twice, minus and zero the forward (LiDAR x) translation of the first pair; one that
 has learned the sequence's speed from appearance predicts about the same for all four. The table gives, per pair
-kind, the mean true and predicted forward translation and the mean absolute error of the whole translation.
+kind, the mean true and predicted forward translation and the mean absolute error of the whole translation, for the
+prediction (l0) and for the coarser poses it was refined from (l1, l2, l3): whether the refinement refines.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ KINDS = {"(i, i-1)": (0, -1), "(i, i-2)": (0, -2), "(i-1, i) reversed": (-1, 0),
 
 
 def probe(model, seq, every: int, device: str) -> dict[str, np.ndarray]:
-    """Per pair kind, rows [true x, predicted x, |t error|] over frames 2, 2+every, ..."""
+    """Per pair kind, rows [true x, predicted x, |t error| of l0, l1, l2, l3] over frames 2, 2+every, ..."""
     from dvlo.data.pairs import OdometryPairs
     from dvlo.model.inputs import batch_frames
 
@@ -39,9 +40,10 @@ def probe(model, seq, every: int, device: str) -> dict[str, np.ndarray]:
         for kind, (a, b) in KINDS.items():
             src, dst = i + a, i + b
             with torch.no_grad():
-                T = model.estimate(enc[src], enc[dst]).matrix.double().cpu().numpy()[0]
+                poses = model.estimate(enc[src], enc[dst])
+            t = torch.stack(poses.trans)[:, 0].double().cpu().numpy()  # [4, 3] l0..l3
             T_gt = pairs.ground_truth(0, src, dst)
-            out[kind].append((T_gt[0, 3], T[0, 3], np.linalg.norm(T[:3, 3] - T_gt[:3, 3])))
+            out[kind].append((T_gt[0, 3], t[0, 0], *np.linalg.norm(t - T_gt[:3, 3], axis=1)))
     return {k: np.asarray(v) for k, v in out.items()}
 
 
@@ -60,12 +62,15 @@ def main() -> None:
     model = load_checkpoint(checkpoint, device=args.device)[0]
 
     print(f"Machine: {machine_description()}, {torch.get_num_threads()} torch thread(s); checkpoint {checkpoint}")
-    print("| sequence | pair | pairs | true forward x m | predicted forward x m | mean translation error m |")
-    print("|---|---|---|---|---|---|")
+    print("| sequence | pair | pairs | true forward x m | predicted forward x m | mean translation error m "
+          "| error of l1 / l2 / l3 m |")
+    print("|---|---|---|---|---|---|---|")
     for name in filter(None, args.sequences.split(",")):
         seq = KittiOdometrySequence(args.data, name)
         for kind, r in probe(model, seq, args.every, args.device).items():
-            print(f"| {name} | {kind} | {len(r)} | {r[:, 0].mean():+.3f} | {r[:, 1].mean():+.3f} | {r[:, 2].mean():.3f} |")
+            coarse = " / ".join(f"{e:.3f}" for e in r[:, 3:].mean(0))
+            print(f"| {name} | {kind} | {len(r)} | {r[:, 0].mean():+.3f} | {r[:, 1].mean():+.3f} | {r[:, 2].mean():.3f} "
+                  f"| {coarse} |")
 
 
 if __name__ == "__main__":
