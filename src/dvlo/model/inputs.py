@@ -145,10 +145,10 @@ def range_image_inputs(frame: FrameBatch, config: DVLOConfig) -> GridInputs:
     """Radius filter, cylindrical projection, per-pixel (u', v') and fusion mask (spec §1)."""
     raw = frame.points if frame.aug is None else transform_points(se3_inverse(frame.aug), frame.points)
     valid = frame.valid
-    if config.max_radius_xy is not None:  # §1: applied in every forward pass, evaluation included
-        rx, ry, _, _ = coordinates(raw)
-        valid = valid & (rx * rx + ry * ry <= config.max_radius_xy**2)
     x, y, z, _ = coordinates(frame.points)
+    if config.max_radius_xy is not None:  # §1: applied in every forward pass, evaluation included
+        rx, ry = (x, y) if frame.aug is None else coordinates(raw)[:2]
+        valid = valid & (rx * rx + ry * ry <= config.max_radius_xy**2)
     valid = valid & ((x != 0) | (y != 0) | (z != 0))  # an all-zero point means "empty" on the grid (§1)
     xyz, index = range_image(frame.points, valid, config.grid)  # [B, 3, H, W], [B, H, W]
     grid_valid = index >= 0
