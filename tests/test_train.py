@@ -43,7 +43,16 @@ def test_resume_continues_exactly(raw_root, tmp_path, run_cli, one_thread):
     _train(run_cli, raw_root, tmp_path / "a")
     # 5 pairs, batch 2 -> 2 steps per epoch; stop inside epoch 1 after step 3, then resume.
     _train(run_cli, raw_root, tmp_path / "b", "--max-steps", "3")
+    # A run killed after logging step 4 but before saving its state: the resumed run repeats step 4, and the log
+    # must keep only the repeat.
+    log = tmp_path / "b" / "log.csv"
+    columns = log.read_text().splitlines()[0].count(",")
+    with log.open("a") as f:
+        f.write("4," + ",".join(["123.0"] * columns) + "\n")
     _train(run_cli, raw_root, tmp_path / "b", "--resume")
+    with log.open() as f:
+        steps = [int(r["step"]) for r in csv.DictReader(f) if r["loss"]]
+    assert steps == sorted(set(steps)), steps  # every training step once
     a, b = _losses(tmp_path / "a"), _losses(tmp_path / "b")
     assert sorted(a) == sorted(b) == [1, 2, 3, 4]
     assert b[4] == a[4] and b[3] == a[3], (a, b)

@@ -95,6 +95,7 @@ class Trainer(EpochLoop):
         self.logger = RunLogger(self.run_dir, fields=LOG_FIELDS, enabled=self.dist.is_main)
         if resume:
             self._load(self.run_dir / "state.pt")
+            self.logger.resume_at(self.global_step)
         elif self.dist.is_main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             write_text_atomic(self.run_dir / "config.json", json.dumps(
