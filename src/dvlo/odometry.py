@@ -24,7 +24,7 @@ from dvlo.checkpoint import load_checkpoint
 from dvlo.data.calib import Calib, read_calib
 from dvlo.errors import DvloInputError
 from dvlo.model.config import DVLOConfig
-from dvlo.model.dvlo import DVLO
+from dvlo.model.dvlo import DVLO, check_finest_level
 from dvlo.model.inputs import batch_frames
 from dvlo.model.set_conv import PointLevel
 
@@ -41,8 +41,7 @@ class Odometry:
     """Frame-by-frame DVLO. Holds the previous frame's encoding and the chained poses."""
 
     def __init__(self, model: DVLO, calib: Calib, device: torch.device | str = "cpu", finest_level: int = 0):
-        if not 0 <= finest_level <= 3:
-            raise ValueError(f"finest_level must be 0..3, not {finest_level}")
+        check_finest_level(finest_level)  # at construction, not at the second step
         self.device = torch.device(device)
         self.finest_level = finest_level  # > 0: stop the refinement early, for speed (see `DVLO.estimate`)
         self.model = model.to(self.device).eval()

@@ -43,6 +43,12 @@ class PoseOutput:
         return se3_from_qt(self.quats[0], self.trans[0])
 
 
+def check_finest_level(level: int) -> None:
+    """The early exit's level must be one of the four pose levels (0 = the paper's full refinement)."""
+    if not 0 <= level <= 3:
+        raise ValueError(f"finest_level must be 0..3, not {level}")
+
+
 class RefineLevel(nn.Module):
     """One refinement step at level l (spec §6): warp, re-project, cost volume, set upconv, new E and M, compose."""
 
@@ -143,8 +149,7 @@ class DVLO(nn.Module):
         half the paper network's CPU time, but it is where a checkpoint that measures the motion gets most of its
         accuracy (`benchmarks/motion_probe.py` reports each level's error; README, latency).
         """
-        if not 0 <= finest_level <= 3:
-            raise ValueError(f"finest_level must be 0..3, not {finest_level}")
+        check_finest_level(finest_level)
         cost = self.cost_volume(f1[2], f2[2])  # cost volume at l2, no warp: [B, 64, H2, W2]
         coarse = self.coarse_embedding(f1[2].xyz, f1[2].valid, cost)  # E at l3 on f1's unwarped l3 grid
         mask = self.coarse_mask(torch.cat((f1[3].feat, coarse.feat), 1))  # [B, 64, H3, W3] logits
@@ -175,4 +180,4 @@ class DVLO(nn.Module):
         return [{"params": rest, "weight_decay": weight_decay}, {"params": loss_params, "weight_decay": wd_loss}]
 
 
-__all__ = ["DVLO", "PoseOutput", "RefineLevel"]
+__all__ = ["DVLO", "PoseOutput", "RefineLevel", "check_finest_level"]
