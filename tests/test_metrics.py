@@ -220,6 +220,31 @@ def test_rpe_axes_separates_a_bias_from_noise(gt00):
     np.testing.assert_allclose(rotation_vectors(np.eye(3)), 0.0)
 
 
+def test_rpe_axes_gain_measures_how_much_of_the_motion_is_followed(gt00):
+    """Relative motions of a real trajectory with their yaw scaled by 0.67 and their forward step by 0.8 come back
+    as gains 0.67 and 0.8 (the other axes 1); an axis whose true motion never varies has no gain (None)."""
+    from dvlo.metrics.trajectory import relative_motions, rotation_vectors, rpe_axes
+
+    gt = gt00[:400]  # turns and speed changes
+    rel = relative_motions(gt)  # [n-1, 4, 4]
+    rv = rotation_vectors(rel[:, :3, :3])  # [n-1, 3] rad
+    est_rel = []
+    for T, (rx, ry, rz) in zip(rel, rv):
+        # rotation vectors compose exactly only about one axis; KITTI's motion is nearly pure yaw, so the other
+        # two are kept from the true rotation by applying only the yaw change
+        E = T.copy()
+        E[:3, :3] = rot_y(-0.33 * ry) @ T[:3, :3]
+        E[2, 3] *= 0.8
+        est_rel.append(E)
+    axes = rpe_axes(gt, chain(gt[0], est_rel))
+    assert axes["r_gain"][1] == pytest.approx(0.67, abs=0.01)
+    assert axes["t_gain"][2] == pytest.approx(0.8, abs=1e-9)
+    assert axes["t_gain"][0] == pytest.approx(1.0, abs=1e-9)
+    straight = chain(np.eye(4), [se3(np.eye(3), [0.0, 0.0, 1.0])] * 20)  # constant speed, no turn
+    flat = rpe_axes(straight, chain(np.eye(4), [se3(np.eye(3), [0.0, 0.0, 0.9])] * 20))
+    assert flat["t_gain"] == [None, None, None] and flat["r_gain"] == [None, None, None]
+
+
 def test_agrees_with_kiss_icp_devkit_port(gt00):
     # KISS-ICP ships a C++ port of the devkit (float results; its rotation uses pi ~ 3.14 and deg/m) and an
     # Eigen::umeyama ATE: an independent implementation to agree with.

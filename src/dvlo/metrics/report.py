@@ -44,7 +44,7 @@ class SequenceMetrics:
     rpe_trans_median: float  # per-frame relative translation error, median, m
     rpe_rot_mean: float  # per-frame relative rotation error, mean, degrees
     rpe_rot_median: float  # per-frame relative rotation error, median, degrees
-    rpe_axes: dict[str, list[float]]  # per-axis bias and spread of the per-frame error (`trajectory.rpe_axes`)
+    rpe_axes: dict[str, list[float | None]]  # per-axis bias, spread and gain per frame (`trajectory.rpe_axes`)
     frames: int  # number of poses
     path_length: float  # ground-truth path length, m
     # Raw errors, kept for pooling and plots; not written to JSON.

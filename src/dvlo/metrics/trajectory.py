@@ -53,10 +53,13 @@ def frame_errors(gt: np.ndarray, est: np.ndarray) -> np.ndarray:
 
     General 4x4 inverses, for the reason given in `dvlo.metrics.kitti.kitti_segment_errors`.
     """
-    gt, est = np.asarray(gt, np.float64), np.asarray(est, np.float64)
-    rel_gt = np.linalg.inv(gt[:-1]) @ gt[1:]  # [n-1, 4, 4]
-    rel_est = np.linalg.inv(est[:-1]) @ est[1:]  # [n-1, 4, 4]
-    return np.linalg.inv(rel_gt) @ rel_est  # [n-1, 4, 4]
+    return np.linalg.inv(relative_motions(gt)) @ relative_motions(est)  # [n-1, 4, 4]
+
+
+def relative_motions(poses: np.ndarray) -> np.ndarray:
+    """The motion between consecutive poses, P_i^-1 P_{i+1}: [n, 4, 4] -> [n-1, 4, 4] (float64)."""
+    poses = np.asarray(poses, np.float64)
+    return np.linalg.inv(poses[:-1]) @ poses[1:]
 
 
 def rpe_errors(gt: np.ndarray, est: np.ndarray, err: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -78,21 +81,37 @@ def rotation_vectors(R: np.ndarray) -> np.ndarray:
     return w * scale[..., None]
 
 
-def rpe_axes(gt: np.ndarray, est: np.ndarray, err: np.ndarray | None = None) -> dict[str, list[float]]:
+def rpe_axes(gt: np.ndarray, est: np.ndarray, err: np.ndarray | None = None) -> dict[str, list[float | None]]:
     """Per-frame relative errors per camera-0 axis (x, y, z): translation in m and rotation-vector components in
     degrees (about x: pitch, y: yaw, z: roll), each as mean and standard deviation over the frame pairs.
 
+    Also the gain per axis, `t_gain` and `r_gain`: the least-squares slope of the estimated relative motion's
+    component on the true one. 1 follows the motion; below 1 the estimates shrink towards their mean (a network
+    that turns 0.67° where the car turns 1° has a yaw gain of 0.67). None where the true component barely varies
+    (standard deviation under 1 cm or 0.05° per frame, e.g. the near-constant speed of a simulated drive): there
+    the slope would fit noise.
     `err`: the `frame_errors(gt, est)` if already computed.
     """
     err = frame_errors(gt, est) if err is None else err  # [n-1, 4, 4]
     t = err[:, :3, 3]  # [n-1, 3]
     r = np.degrees(rotation_vectors(err[:, :3, :3]))  # [n-1, 3]
+    rel_gt, rel_est = relative_motions(gt), relative_motions(est)  # [n-1, 4, 4] each
+    r_gt, r_est = (np.degrees(rotation_vectors(m[:, :3, :3])) for m in (rel_gt, rel_est))  # [n-1, 3] each
     return {
         "t_mean": t.mean(0).tolist(),
         "t_std": t.std(0).tolist(),
         "r_mean_deg": r.mean(0).tolist(),
         "r_std_deg": r.std(0).tolist(),
+        "t_gain": _gains(rel_gt[:, :3, 3], rel_est[:, :3, 3], 0.01),
+        "r_gain": _gains(r_gt, r_est, 0.05),
     }
+
+
+def _gains(true: np.ndarray, est: np.ndarray, min_std: float) -> list[float | None]:
+    """Slope of `est` on `true` per column `[n, 3]`, None where the true column's std is below `min_std`."""
+    dt, de = true - true.mean(0), est - est.mean(0)
+    var = (dt**2).mean(0)  # [3]
+    return [float((dt[:, i] * de[:, i]).mean() / var[i]) if var[i] >= min_std**2 else None for i in range(3)]
 
 
 @dataclass(frozen=True)
