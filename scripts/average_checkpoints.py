@@ -10,10 +10,10 @@ taken from the first checkpoint. Checkpoints of another config are refused.
 from __future__ import annotations
 
 import argparse
-
-import torch
+import sys
 
 from dvlo.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
+from dvlo.errors import DvloInputError
 
 
 def main() -> None:
@@ -22,6 +22,8 @@ def main() -> None:
     ap.add_argument("inputs", nargs="+")
     ap.add_argument("--note", action="append", default=None, help="one per input: what it is (kept in the file)")
     args = ap.parse_args()
+    if args.note and len(args.note) != len(args.inputs):
+        ap.error(f"{len(args.note)} --note for {len(args.inputs)} checkpoints")  # exit 2
     model = load_checkpoint(args.inputs[0])[0]
     for path in args.inputs[1:]:
         load_checkpoint(path, expected_config=model.config)  # refuses (naming the fields) another config
@@ -36,5 +38,8 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    torch.set_grad_enabled(False)
-    main()
+    try:
+        main()
+    except DvloInputError as e:  # a missing or mismatched checkpoint: one line, exit 2
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)

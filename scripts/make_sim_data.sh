@@ -39,7 +39,7 @@ replay() {  # replay ROOT SEQ SOURCE START PRESET SEED
     rm -f "$slice"
   fi
 }
-# Run 15 (the shipped checkpoints under-turned: yaw slope 0.67 on 19) added 34-38, the 150-frame stretches of 00-06
+# Run 15 (the shipped checkpoints under-turned: yaw gain 0.67 on 19) added 34-38, the 150-frame stretches of 00-06
 # with the most heading change that overlap no stretch above nor validation 19 (279-183° of heading change each).
 for spec in 11:00:1000:urban 12:02:2000:suburban 13:05:1200:mixed 14:00:3000:suburban \
     26:00:2000:urban 27:02:3500:suburban 28:05:2200:mixed 29:06:600:urban 33:01:500:highway \

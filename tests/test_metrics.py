@@ -229,11 +229,10 @@ def test_rpe_axes_gain_measures_how_much_of_the_motion_is_followed(gt00):
     rel = relative_motions(gt)  # [n-1, 4, 4]
     rv = rotation_vectors(rel[:, :3, :3])  # [n-1, 3] rad
     est_rel = []
-    for T, (rx, ry, rz) in zip(rel, rv):
-        # rotation vectors compose exactly only about one axis; KITTI's motion is nearly pure yaw, so the other
-        # two are kept from the true rotation by applying only the yaw change
+    for T, yaw in zip(rel, rv[:, 1]):
+        # KITTI's rotations are nearly pure yaw, so rot_y(−0.33·yaw)·R leaves 0.67 of the yaw and the rest as it was
         E = T.copy()
-        E[:3, :3] = rot_y(-0.33 * ry) @ T[:3, :3]
+        E[:3, :3] = rot_y(-0.33 * yaw) @ T[:3, :3]
         E[2, 3] *= 0.8
         est_rel.append(E)
     axes = rpe_axes(gt, chain(gt[0], est_rel))

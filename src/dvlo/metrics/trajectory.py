@@ -92,10 +92,10 @@ def rpe_axes(gt: np.ndarray, est: np.ndarray, err: np.ndarray | None = None) -> 
     the slope would fit noise.
     `err`: the `frame_errors(gt, est)` if already computed.
     """
-    err = frame_errors(gt, est) if err is None else err  # [n-1, 4, 4]
+    rel_gt, rel_est = relative_motions(gt), relative_motions(est)  # [n-1, 4, 4] each
+    err = np.linalg.inv(rel_gt) @ rel_est if err is None else err  # [n-1, 4, 4], as `frame_errors`
     t = err[:, :3, 3]  # [n-1, 3]
     r = np.degrees(rotation_vectors(err[:, :3, :3]))  # [n-1, 3]
-    rel_gt, rel_est = relative_motions(gt), relative_motions(est)  # [n-1, 4, 4] each
     r_gt, r_est = (np.degrees(rotation_vectors(m[:, :3, :3])) for m in (rel_gt, rel_est))  # [n-1, 3] each
     return {
         "t_mean": t.mean(0).tolist(),
