@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from dvlo.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
+from dvlo.checkpoint import load_checkpoint, save_checkpoint
 from dvlo.errors import DvloInputError
 
 
@@ -25,9 +25,9 @@ def main() -> None:
     if args.note and len(args.note) != len(args.inputs):
         ap.error(f"{len(args.note)} --note for {len(args.inputs)} checkpoints")  # exit 2
     model = load_checkpoint(args.inputs[0])[0]
-    for path in args.inputs[1:]:
-        load_checkpoint(path, expected_config=model.config)  # refuses (naming the fields) another config
-    states = [read_checkpoint(path)["state_dict"] for path in args.inputs]
+    # each file read once; another config is refused, naming the fields
+    others = [load_checkpoint(path, expected_config=model.config)[0] for path in args.inputs[1:]]
+    states = [m.state_dict() for m in (model, *others)]
     mean = {
         k: (sum(s[k].double() for s in states) / len(states)).to(v.dtype) if v.is_floating_point() else v
         for k, v in states[0].items()
