@@ -38,7 +38,7 @@ ORDER = [0, 1, 2, 3, 4, 3, 2, 1] * 2
 WARMUP = 3
 
 
-def child(config: str, threads: int, mode: str, local_fusion: str) -> None:
+def child(config: str, threads: int, mode: str, local_fusion: str, finest_level: int) -> None:
     """Time one tree (whichever dvlo is importable) and print one JSON line."""
     import torch
 
@@ -52,7 +52,8 @@ def child(config: str, threads: int, mode: str, local_fusion: str) -> None:
     images = [drive.image(i) for i in range(5)]
     torch.manual_seed(0)
     model = DVLO(PRESETS[config](local_fusion=local_fusion))
-    step = {"stream": _stream_step, "train": _train_step, "fusers": _fuser_step}[mode](model, drive, scans, images)
+    steps = {"stream": _stream_step, "train": _train_step, "fusers": _fuser_step}
+    step = steps[mode](model, drive, scans, images, finest_level)
     cpu, wall, outputs = [], [], []
     for n, i in enumerate(ORDER):
         c0, w0 = time.process_time(), time.perf_counter()
@@ -63,15 +64,15 @@ def child(config: str, threads: int, mode: str, local_fusion: str) -> None:
     print(json.dumps({"cpu": statistics.median(cpu), "wall": statistics.median(wall), "outputs": outputs}))
 
 
-def _stream_step(model, drive, scans, images):
+def _stream_step(model, drive, scans, images, finest_level):
     """`Odometry.step` of frame i -> its pose."""
     from dvlo.odometry import Odometry
 
-    odo = Odometry(model, drive.calib, "cpu")
+    odo = Odometry(model, drive.calib, "cpu", finest_level)
     return lambda i: odo.step(scans[i], images[i]).tolist()
 
 
-def _fuser_step(model, drive, scans, images):
+def _fuser_step(model, drive, scans, images, finest_level):
     """The four Local Fusers on the inputs frame i gave them while streamed -> the sum of their outputs."""
     import torch
 
@@ -100,7 +101,7 @@ def _fuser_step(model, drive, scans, images):
     return step
 
 
-def _train_step(model, drive, scans, images):
+def _train_step(model, drive, scans, images, finest_level):
     """One optimiser step on the batch of the pairs (i, i−1) and (i−1, i) -> its loss (no augmentation)."""
     import torch
 
@@ -123,11 +124,11 @@ def _train_step(model, drive, scans, images):
     return step
 
 
-def run_child(tree: Path, config: str, threads: int, mode: str, local_fusion: str) -> dict:
+def run_child(tree: Path, config: str, threads: int, mode: str, local_fusion: str, finest_level: int) -> dict:
     env = {**os.environ, "PYTHONPATH": str(tree / "src"), "OMP_NUM_THREADS": str(threads)}
-    out = subprocess.run([sys.executable, __file__, "--child", "--config", config, "--threads", str(threads),
-                          "--mode", mode, "--local-fusion", local_fusion], env=env, capture_output=True, text=True,
-                         check=True)
+    cmd = [sys.executable, __file__, "--child", "--config", config, "--threads", str(threads), "--mode", mode,
+           "--local-fusion", local_fusion, "--finest-level", str(finest_level)]
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -142,13 +143,15 @@ def main() -> None:
                          "fusers: the four Local Fusers alone on one frame's inputs")
     ap.add_argument("--local-fusion", choices=("cluster", "attention", "conv"), default="cluster",
                     help="the model's Local Fuser (default: the paper's cluster)")
+    ap.add_argument("--finest-level", type=int, default=0,
+                    help="stream mode: stop the refinement at this level (the early exit of `dvlo odometry`)")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        return child(args.config, args.threads, args.mode, args.local_fusion)
+        return child(args.config, args.threads, args.mode, args.local_fusion, args.finest_level)
     if not args.base:
         ap.error("--base REVISION is required")
-    from dvlo.machine import cpu_name
+    from dvlo.machine import cpu_counters, cpu_name, format_steal, steal_share
 
     unit, what = {"stream": ("frame", "pose"), "train": ("step", "first-step loss"),
                   "fusers": ("frame", "output sum")}[args.mode]
@@ -163,12 +166,15 @@ def main() -> None:
         subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(base_tree), rev],
                        capture_output=True, check=True)
         try:
+            counters = cpu_counters()
             rounds = {"base": [], "this": []}
             for r in range(args.rounds):
                 for side, tree in (("base", base_tree), ("this", REPO)):
-                    rounds[side].append(run_child(tree, args.config, args.threads, args.mode, args.local_fusion))
+                    rounds[side].append(run_child(tree, args.config, args.threads, args.mode, args.local_fusion,
+                                                   args.finest_level))
                 print(f"round {r + 1}/{args.rounds}: base {rounds['base'][-1]['cpu']:.1f}, this checkout "
                       f"{rounds['this'][-1]['cpu']:.1f} CPU ms/{unit}", file=sys.stderr)
+            steal = steal_share(counters, cpu_counters())
         finally:
             subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(base_tree)],
                            capture_output=True)
@@ -180,9 +186,10 @@ def main() -> None:
     rel = diff / max(float(np.abs(base_out).max()), 1e-30)  # an output sum of many values needs a relative scale
     med = {s: {k: statistics.median(x[k] for x in rounds[s]) for k in ("cpu", "wall")} for s in rounds}
     print(f"machine: {platform.machine()} {cpu_name()}, {os.cpu_count()} CPUs, {args.threads} torch thread(s); "
-          f"{args.config} config ({args.local_fusion} Local Fuser), {args.mode} mode, "
+          f"{args.config} config ({args.local_fusion} Local Fuser), {args.mode} mode"
+          f"{f', exit at l{args.finest_level}' if args.finest_level else ''}, "
           f"{len(ORDER) - WARMUP} timed {unit}s after {WARMUP} warm-up, "
-          f"{args.rounds} rounds")
+          f"{args.rounds} rounds; host steal {format_steal(steal)} of the machine's CPU time")
     print(f"| tree | CPU ms/{unit} per round | median CPU ms/{unit} | median wall ms/{unit} |")
     print("|---|---|---|---|")
     this = f"this checkout ({head}{' + uncommitted changes' if dirty else ''})"

@@ -19,7 +19,9 @@ What it measures, per frame, batch 1, paper config (64×1800 grid, 384×1296 ima
 - beside the wall-clock latency, the process CPU time per frame (all threads summed), which a busy shared machine
   disturbs less than wall time (with 1 thread it is the latency on an idle core).
 The five real frames are replayed forwards and backwards (0 1 2 3 4 3 2 1 0 1 …) so consecutive frames stay
-neighbours. Timings on a shared machine are noisy: the table says which machine and how many torch threads.
+neighbours. Timings on a shared machine are noisy: the table says which machine and how many torch threads, and
+each row's host steal (`dvlo.machine.cpu_counters`: the share of the machine's CPU time the hypervisor gave to other
+guests while the row ran; "-" off Linux). A row with much steal is slow for reasons outside the code.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dvlo.machine import cpu_name
+from dvlo.machine import cpu_counters, cpu_name, format_steal, steal_share
 
 REPO = Path(__file__).resolve().parents[1]
 RAW_DATE = REPO.parent / "shared" / "data" / "kitti-raw-mini" / "2011_09_26"
@@ -167,14 +169,17 @@ def main(argv: list[str] | None = None) -> None:
         ("DVLO cluster, exit at l1 (--finest-level 1)", dict(local_fusion="cluster"), 1),
     ]:
         cfg = PRESETS[args.config](**changes)
+        counters = cpu_counters()
         ms, cpu, fuse, gpu, model = time_dvlo(cfg, drive.calib, scans, images, order, args.warmup, device, finest)
         if not finest:  # the early exit runs the same model: no column of its own in the parameter table
             models[name] = model
         fuse_ms = np.median(fuse) if hasattr(model, "local_fusers") else float("nan")
-        rows.append((name, np.median(ms), np.percentile(ms, 90), np.median(cpu), fuse_ms, rss_mib(), gpu))
+        rows.append((name, np.median(ms), np.percentile(ms, 90), np.median(cpu), fuse_ms, rss_mib(), gpu,
+                     steal_share(counters, cpu_counters())))
+    counters = cpu_counters()
     ms, cpu = time_kiss(scans, order, args.warmup)
     rows.append(("KISS-ICP (default config)", np.median(ms), np.percentile(ms, 90), np.median(cpu), float("nan"),
-                 rss_mib(), float("nan")))
+                 rss_mib(), float("nan"), steal_share(counters, cpu_counters())))
 
     print(f"machine: {platform.machine()} {cpu_name()}, {torch.get_num_threads()} torch threads "
           f"of {__import__('os').cpu_count()} CPUs, device {device}"
@@ -184,12 +189,14 @@ def main(argv: list[str] | None = None) -> None:
           f"{max(len(s) for s in scans)} points; process RSS before the models: {base_rss:.0f} MiB")
     print()
     print("| method | median ms/frame | p90 ms/frame | median CPU ms/frame | "
-          "Local Fusers ms/frame (CPU time; CUDA: events) | peak RSS MiB (cumulative) | peak GPU MiB |")
-    print("|---|---|---|---|---|---|---|")
-    for name, med, p90, cpu_ms, fuse_ms, rss, gpu in rows:
+          "Local Fusers ms/frame (CPU time; CUDA: events) | peak RSS MiB (cumulative) | peak GPU MiB | "
+          "host steal |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name, med, p90, cpu_ms, fuse_ms, rss, gpu, steal in rows:
         gpu_s = "-" if np.isnan(gpu) else f"{gpu:.0f}"
         fuse_s = "-" if np.isnan(fuse_ms) else f"{fuse_ms:.1f}"
-        print(f"| {name} | {med:.1f} | {p90:.1f} | {cpu_ms:.1f} | {fuse_s} | {rss:.0f} | {gpu_s} |")
+        print(f"| {name} | {med:.1f} | {p90:.1f} | {cpu_ms:.1f} | {fuse_s} | {rss:.0f} | {gpu_s} | "
+              f"{format_steal(steal)} |")
     print()
     print("| module | cluster | attention | conv | lidar-only |")
     print("|---|---|---|---|---|")

@@ -111,12 +111,30 @@ def test_odometry_cli_writes_one_pose_per_frame_and_evaluates(sequence_root, run
         poses = read_kitti_poses(out / "00.txt")
         assert poses.shape == (5, 4, 4) and np.allclose(poses[0], np.eye(4))
         timing = json.loads((out / "timing.json").read_text())
-        assert {"ms_per_frame_median", "ms_per_frame_p90", "device", "threads"} <= timing.keys()
+        assert {"ms_per_frame_median", "ms_per_frame_p90", "device", "threads", "host_steal"} <= timing.keys()
         assert (out / "metrics.json").is_file() and (out / "00.png").is_file()  # GT exists: evaluated
         trajectories.append(poses)
     assert not np.allclose(trajectories[0], trajectories[1])  # the l1 exit really skips the l0 refinement
     r = run_cli("odometry", "--data", sequence_root, "--sequence", "00", "--out", tmp_path / "x", "--finest-level", 4)
     assert r.code == 2 and "--finest-level" in r.err
+
+
+def test_host_steal_from_proc_stat(tmp_path):
+    """The steal share between two /proc/stat readings: stolen ticks over all ticks of the aggregate cpu line."""
+    from dvlo.machine import cpu_counters, format_steal, steal_share
+
+    def stat(user, idle, steal):  # user nice system idle iowait irq softirq steal guest guest_nice
+        path = tmp_path / f"stat{user}"
+        path.write_text(f"cpu  {user} 0 10 {idle} 0 0 0 {steal} 0 0\ncpu0 1 2 3 4 5 6 7 8 9 10\n")
+        return cpu_counters(path)
+
+    before, after = stat(100, 1000, 50), stat(400, 1300, 450)  # +300 user, +300 idle, +400 steal: 1000 ticks
+    assert before == (50, 1160)
+    assert steal_share(before, after) == pytest.approx(0.4)
+    assert format_steal(steal_share(before, after)) == "40 %"
+    assert cpu_counters(tmp_path / "missing") is None
+    assert steal_share(None, after) is None and format_steal(None) == "-"
+    assert steal_share(after, after) is None  # no time passed: no share
 
 
 # --- bad input: one line naming the file and the problem, exit 2 ------------------------------------------

@@ -17,7 +17,7 @@ from dvlo.data.calib import Calib
 from dvlo.data.kitti import KittiOdometrySequence
 from dvlo.errors import FrameError
 from dvlo.fileio import write_text_atomic
-from dvlo.machine import machine_description
+from dvlo.machine import cpu_counters, machine_description, steal_share
 from dvlo.trajectory import write_kitti_poses
 
 
@@ -31,6 +31,7 @@ class OdometryRun:
     ms_per_frame: np.ndarray  # [n] wall time of each step
     device: str
     threads: int
+    host_steal: float | None = None  # share of the machine's CPU time the hypervisor gave to others (Linux guests)
 
     def timing(self) -> dict:
         ms = self.ms_per_frame[1:] if len(self.ms_per_frame) > 1 else self.ms_per_frame  # frame 0 only primes
@@ -42,6 +43,7 @@ class OdometryRun:
             "device": self.device,
             "threads": self.threads,
             "machine": machine_description(),
+            "host_steal": self.host_steal,
         }
 
 
@@ -67,6 +69,7 @@ def run_sequence(seq: KittiOdometrySequence, odometry, method: str, device: str 
     n = len(seq) if frames is None else min(frames, len(seq))
     lidar_poses = np.empty((n, 4, 4))
     ms = np.empty(n)
+    counters = cpu_counters()
     for i in tqdm(range(n), desc=f"{method} {seq.name}", unit="frame", disable=not progress):
         scan, image = seq.scan(i), seq.image(i)
         t0 = time.perf_counter()
@@ -79,7 +82,8 @@ def run_sequence(seq: KittiOdometrySequence, odometry, method: str, device: str 
         ms[i] = 1000.0 * (time.perf_counter() - t0)
         lidar_poses[i] = pose
     # LiDAR poses in LiDAR frame 0 -> cam0 poses in cam0 frame 0: W_cam = Tr · W_lidar · Tr⁻¹ (evaluation.md).
-    return OdometryRun(seq.name, method, seq.calib.lidar_to_cam(lidar_poses), ms, device, torch.get_num_threads())
+    return OdometryRun(seq.name, method, seq.calib.lidar_to_cam(lidar_poses), ms, device, torch.get_num_threads(),
+                       steal_share(counters, cpu_counters()))
 
 
 def write_run(run: OdometryRun, out_dir: str | Path) -> Path:

@@ -36,6 +36,7 @@ def odometry_cmd(
     """Stream a sequence through the odometry, write DIR/XX.txt and DIR/timing.json, evaluate against GT."""
     from dvlo.data.kitti import KittiOdometrySequence
     from dvlo.errors import DvloInputError
+    from dvlo.machine import format_steal
     from dvlo.metrics.report import evaluate_trajectories, format_table
     from dvlo.pipeline import make_odometry, run_sequence, write_run
 
@@ -51,7 +52,7 @@ def odometry_cmd(
     path = write_run(run, out)  # write poses
     timing = run.timing()
     typer.echo(f"wrote {path} ({len(run.poses_cam0)} poses); {timing['ms_per_frame_median']:.1f} ms/frame median "
-               f"on {device}, {timing['threads']} threads")
+               f"on {device}, {timing['threads']} threads, host steal {format_steal(timing['host_steal'])}")
     if seq.poses is not None:  # evaluate, write results
         gt = seq.poses[: len(run.poses_cam0)]
         metrics = evaluate_trajectories({sequence: (gt, run.poses_cam0)}, out, label=method)
