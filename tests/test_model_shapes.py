@@ -153,3 +153,29 @@ def test_shared_mlp_pooled_equals_gather_first(training, k, centres):
         with torch.set_grad_enabled(grad):
             torch.testing.assert_close(mlp.pooled(src, index, ok, centre), want, atol=1e-4, rtol=1e-4)
             torch.testing.assert_close(mlp.pooled(src, index, ok), want_no_centre, atol=1e-4, rtol=1e-4)
+
+
+def test_image_pyramid_eval_folds_batch_norm():
+    """The eval path (BN folded into the conv, channels-last memory) gives what conv + BN + ReLU give unfolded, on
+    a planar input and on the channels-last batch `batch_frames` builds."""
+    from dvlo.model.image_pyramid import ImagePyramid
+
+    torch.manual_seed(0)
+    pyramid = ImagePyramid((8, 16, 32, 64)).eval()
+    with torch.no_grad():
+        for bn in (m for m in pyramid.modules() if isinstance(m, torch.nn.BatchNorm2d)):
+            bn.running_mean.normal_()
+            bn.running_var.uniform_(0.5, 2.0)
+            bn.weight.normal_()
+            bn.bias.normal_()
+    x = torch.randn(2, 3, 50, 70)
+    ref, want = x, []
+    for block in pyramid.blocks:
+        for seq in (block.conv1, block.conv2):
+            ref = torch.nn.Sequential.forward(seq, ref)  # the unfolded modules, BN on its running statistics
+        want.append(ref)
+    for image in (x, x.contiguous(memory_format=torch.channels_last)):
+        got = pyramid(image)
+        for g, w in zip(got, want):
+            assert g.is_contiguous()  # the fusers index [B, C, H, W] memory
+            torch.testing.assert_close(g, w, atol=1e-4, rtol=1e-4)

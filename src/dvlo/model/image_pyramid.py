@@ -15,6 +15,8 @@ Every conv uses padding 1, so any input size works: each conv maps n -> floor((n
 
 from __future__ import annotations
 
+import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 # The first-conv stride of each block (spec §3). With s = 2 the second conv has stride 3 (total 6), with s = 1 it
@@ -22,13 +24,28 @@ from torch import Tensor, nn
 DEFAULT_STRIDES = (2, 1, 1, 1)
 
 
-def _conv_bn_relu(c_in: int, c_out: int, stride: int) -> nn.Sequential:
-    # bias=False: BatchNorm's shift makes a conv bias redundant.
-    return nn.Sequential(
-        nn.Conv2d(c_in, c_out, kernel_size=3, stride=stride, padding=1, bias=False),
-        nn.BatchNorm2d(c_out),
-        nn.ReLU(inplace=True),
-    )
+class ConvBNReLU(nn.Sequential):
+    """conv3x3 + BN + ReLU. In eval the BN is folded into the conv (W' = γ/σ · W, b' = β − γμ/σ), which also lets
+    oneDNN run conv, bias and ReLU as one kernel: with channels-last input (see `ImagePyramid.forward`) the paper-size
+    image branch went from about 35 to 15 ms on one CPU thread. A Sequential, so the checkpoint keys stay
+    `conv1.0.weight`, `conv1.1.running_mean`, ...
+    """
+
+    def __init__(self, c_in: int, c_out: int, stride: int) -> None:
+        # bias=False: BatchNorm's shift makes a conv bias redundant.
+        super().__init__(
+            nn.Conv2d(c_in, c_out, kernel_size=3, stride=stride, padding=1, bias=False),
+            nn.BatchNorm2d(c_out),
+            nn.ReLU(inplace=True),
+        )
+
+    def forward(self, x: Tensor) -> Tensor:
+        if self.training:
+            return super().forward(x)
+        conv, bn = self[0], self[1]
+        scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)  # [C_out]
+        w = conv.weight * scale[:, None, None, None]
+        return F.conv2d(x, w, bn.bias - bn.running_mean * scale, conv.stride, conv.padding).relu_()
 
 
 class ImageBlock(nn.Module):
@@ -38,8 +55,8 @@ class ImageBlock(nn.Module):
         super().__init__()
         second = 3 if stride == 2 else 2 * stride
         self.stride = stride * second  # total downsampling of this block
-        self.conv1 = _conv_bn_relu(c_in, c_out, stride)
-        self.conv2 = _conv_bn_relu(c_out, c_out, second)
+        self.conv1 = ConvBNReLU(c_in, c_out, stride)
+        self.conv2 = ConvBNReLU(c_out, c_out, second)
 
     def forward(self, x: Tensor) -> Tensor:
         return self.conv2(self.conv1(x))  # [B, C_out, H / stride, W / stride] (rounded up)
@@ -73,9 +90,12 @@ class ImagePyramid(nn.Module):
     def forward(self, image: Tensor) -> list[Tensor]:
         feats: list[Tensor] = []
         x = image  # [B, 3, Hp, Wp]
+        # oneDNN's 3×3 convs run faster on channels-last (NHWC) memory (measured on CPU, see ConvBNReLU; CUDA's cuDNN
+        # supports the layout too, unmeasured here). `batch_frames` already allocates the image so: then a no-op.
+        x = x.contiguous(memory_format=torch.channels_last)
         for block in self.blocks:
             x = block(x)  # [B, C_l, H_l, W_l]
-            feats.append(x)
+            feats.append(x.contiguous())  # the fusers index [B, C, H, W] memory; the maps are small from l0 on
         return feats
 
 
@@ -94,4 +114,4 @@ def pyramid_shapes(hw: tuple[int, int], strides: tuple[int, ...] = DEFAULT_STRID
     return out
 
 
-__all__ = ["ImagePyramid", "ImageBlock", "pyramid_shapes", "DEFAULT_STRIDES"]
+__all__ = ["ConvBNReLU", "ImagePyramid", "ImageBlock", "pyramid_shapes", "DEFAULT_STRIDES"]

@@ -130,7 +130,10 @@ def batch_frames(
     image = None
     hw = torch.tensor([[Hp, Wp]] * B, dtype=torch.float32)
     if config.modality == "fused":
-        image = torch.zeros(B, 3, Hp, Wp)  # zero after normalisation = the mean colour, in the padding
+        # Zero after normalisation = the mean colour, in the padding. Allocated channels-last ([B, Hp, Wp, 3] memory
+        # seen as [B, 3, Hp, Wp]), the layout the image branch's convolutions run in (`ImagePyramid.forward`): the
+        # copy below interleaves the channels, which costs less than converting the whole padded batch afterwards.
+        image = torch.zeros(B, Hp, Wp, 3).permute(0, 3, 1, 2)
         if images is None:  # no camera: an empty image, so no point is fusable (F_L is zero everywhere)
             hw.zero_()
         for b, im in enumerate([] if images is None else images):
