@@ -5,7 +5,8 @@
 GT and EST are KITTI pose files (cam0). For each bin of the true per-frame yaw (the rotation-vector component about
 camera 0's y axis, |°| per frame) it prints the number of frame pairs, the gain Σ est·true / Σ true² (the share of
 the true turn the estimate recovers: 1 is right, below 1 under-turns; through the origin, because a bin of |yaw|
-holds turns of one size and either sign) and the mean absolute yaw error in °/frame.
+holds turns of one size and either sign; "-" where the bin's true yaw has an RMS under 0.05°/frame) and the mean
+absolute yaw error in °/frame.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from dvlo.metrics.trajectory import relative_motions, rotation_vectors
 from dvlo.trajectory import read_kitti_poses
 
 BINS = (0.0, 0.25, 0.5, 1.0, 2.0, 5.0, 180.0)  # |yaw| °/frame
+MIN_RMS = 0.05  # °/frame
 
 
 def yaw_per_frame(poses: np.ndarray) -> np.ndarray:
@@ -41,8 +43,10 @@ def main() -> None:
             m = (np.abs(true) >= lo) & (np.abs(true) < hi)
             if m.sum() < 2:
                 continue
-            gain = float((est[m] * true[m]).sum() / (true[m] ** 2).sum())
-            print(f"| {path} | {lo:g}-{hi:g} | {m.sum()} | {gain:.2f} | {np.abs(est[m] - true[m]).mean():.3f} |")
+            # As rpe_axes' r_gain: no gain where the car barely turns (RMS under 0.05°/frame), it would fit noise.
+            rms = float(np.sqrt((true[m] ** 2).mean()))
+            gain = f"{(est[m] * true[m]).sum() / (true[m] ** 2).sum():.2f}" if rms >= MIN_RMS else "-"
+            print(f"| {path} | {lo:g}-{hi:g} | {m.sum()} | {gain} | {np.abs(est[m] - true[m]).mean():.3f} |")
 
 
 if __name__ == "__main__":
