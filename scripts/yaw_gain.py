@@ -12,9 +12,11 @@ absolute yaw error in °/frame.
 from __future__ import annotations
 
 import argparse
+import sys
 
 import numpy as np
 
+from dvlo.errors import DvloInputError
 from dvlo.metrics.trajectory import relative_motions, rotation_vectors
 from dvlo.trajectory import read_kitti_poses
 
@@ -32,13 +34,18 @@ def main() -> None:
     ap.add_argument("gt")
     ap.add_argument("est", nargs="+")
     args = ap.parse_args()
-    true = yaw_per_frame(read_kitti_poses(args.gt))
+    try:  # a missing or malformed pose file, or one of another length: one line, exit 2
+        true = yaw_per_frame(read_kitti_poses(args.gt))
+        ests = [yaw_per_frame(read_kitti_poses(path)) for path in args.est]
+        for path, est in zip(args.est, ests):
+            if len(est) != len(true):
+                raise DvloInputError(path, f"{len(est) + 1} poses, the ground truth has {len(true) + 1}")
+    except DvloInputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
     print("| estimate | |yaw| °/frame | pairs | gain | mean |error| °/frame |")
     print("|---|---|---|---|---|")
-    for path in args.est:
-        est = yaw_per_frame(read_kitti_poses(path))
-        if len(est) != len(true):
-            raise SystemExit(f"{path}: {len(est) + 1} poses, the ground truth has {len(true) + 1}")
+    for path, est in zip(args.est, ests):
         for lo, hi in zip(BINS[:-1], BINS[1:]):
             m = (np.abs(true) >= lo) & (np.abs(true) < hi)
             if m.sum() < 2:

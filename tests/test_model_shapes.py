@@ -100,10 +100,10 @@ def test_cpu_and_cuda_agree(drive):
         assert torch.allclose(a, b.cpu(), atol=1e-3), (a, b)
 
 
-def _randomise_batch_norms(mlp) -> None:
+def _randomise_batch_norms(module) -> None:
     """Running statistics and affine parameters away from their identity defaults, so that folding BN matters."""
     with torch.no_grad():
-        for bn in mlp.norms:
+        for bn in (m for m in module.modules() if isinstance(m, torch.nn.BatchNorm2d)):
             bn.running_mean.normal_()
             bn.running_var.uniform_(0.5, 2.0)
             bn.weight.normal_()
@@ -162,12 +162,7 @@ def test_image_pyramid_eval_folds_batch_norm():
 
     torch.manual_seed(0)
     pyramid = ImagePyramid((8, 16, 32, 64)).eval()
-    with torch.no_grad():
-        for bn in (m for m in pyramid.modules() if isinstance(m, torch.nn.BatchNorm2d)):
-            bn.running_mean.normal_()
-            bn.running_var.uniform_(0.5, 2.0)
-            bn.weight.normal_()
-            bn.bias.normal_()
+    _randomise_batch_norms(pyramid)
     x = torch.randn(2, 3, 50, 70)
     ref, want = x, []
     for block in pyramid.blocks:
