@@ -2,9 +2,9 @@
 
     .venv/bin/python scripts/average_checkpoints.py OUT.pt A.pt B.pt [...] [--note "what they are"]
 
-The shipped checkpoint since 2026-12-14 is the average of run 13's epochs 2 and 4 (MODEL_CARD.md). Floating-point
-tensors (weights and BatchNorm statistics) are averaged in float64; integer ones (BatchNorm's batch counter) are
-taken from the first checkpoint. Checkpoints of another config are refused.
+The checkpoint shipped on 2026-12-14 from 00:45 to 03:15 was the average of run 13's epochs 2 and 4 (MODEL_CARD.md
+says what is shipped now). Floating-point tensors (weights and BatchNorm statistics) are averaged in float64; integer
+ones (BatchNorm's batch counter) are taken from the first checkpoint. Checkpoints of another config are refused.
 """
 
 from __future__ import annotations
