@@ -174,3 +174,59 @@ def test_image_pyramid_eval_folds_batch_norm():
         for g, w in zip(got, want):
             assert g.is_contiguous()  # the fusers index [B, C, H, W] memory
             torch.testing.assert_close(g, w, atol=1e-4, rtol=1e-4)
+
+
+def test_centres_take_and_put_round_trip():
+    """`Centres` lists the valid centres of a batch on one flat axis and puts results back, zero elsewhere; its
+    neighbour indices address the batch items side by side, −1 reading point 0 of its own item."""
+    from dvlo.model.compaction import Centres, flat_source
+    from dvlo.model.neighbors import gather_points
+
+    torch.manual_seed(0)
+    valid = torch.rand(2, 9) > 0.4  # [B, L]
+    x = torch.randn(2, 5, 9)  # [B, C, L]
+    for compact in (True, False):
+        centres = Centres(valid, compact)
+        assert centres.count == (int(valid.sum()) if compact else 18)
+        back = centres.put(centres.take(x))  # [B, C, L]
+        torch.testing.assert_close(back, x * valid[:, None] if compact else x)
+        src = torch.randn(2, 4, 6)  # [B, C, N]
+        index = torch.randint(-1, 6, (2, 3, 9))  # [B, K, L]
+        got = gather_points(flat_source(src), centres.take_index(index, 6))  # [1, C, K, M]
+        want = gather_points(src, index)  # [B, C, K, L]
+        torch.testing.assert_close(centres.put(got.flatten(1, 2)).view(2, 4, 3, 9),
+                                   want * valid[:, None, None] if compact else want)
+
+
+@pytest.mark.parametrize("module", ["cost_volume", "set_upconv"])
+def test_eval_compaction_equals_dense(module, monkeypatch):
+    """In eval the cost volume and the set upconv compute only the valid centres; that is exact: the same outputs as
+    the dense computation over every centre, with centres invalid in one batch item and an item with none valid."""
+    import dvlo.model.compaction as compaction
+    from dvlo.model import cost_volume, set_upconv
+    from dvlo.model.set_conv import PointLevel
+
+    torch.manual_seed(0)
+
+    def level(h, w, c):
+        valid = torch.rand(3, h, w) > 0.35  # [B, H, W]
+        valid[2] = False  # the last item: no valid centre at all
+        xyz = torch.randn(3, 3, h, w) * 5 * valid[:, None]
+        return PointLevel(xyz, valid, torch.randn(3, c, h, w) * valid[:, None])
+
+    if module == "cost_volume":
+        net = cost_volume.AttentiveCostVolume(8, 8, (3, 7), 4, (16, 8, 8), (16, 8), stage2_radius=6.0).eval()
+        f1, f2 = level(4, 10, 8), level(4, 10, 8)
+        run = lambda: net(f1, f2)  # noqa: E731
+    else:
+        net = set_upconv.SetUpConv(8, 6, (2, 2), window=(3, 5), k=4, radius=6.0, mlp=(16, 8), mlp2=(8,)).eval()
+        coarse, fine = level(2, 5, 8), level(4, 10, 6)
+        run = lambda: net(coarse, coarse.feat, fine)  # noqa: E731
+    _randomise_batch_norms(net)
+    with torch.no_grad():
+        compacted = run()
+        home = cost_volume if module == "cost_volume" else set_upconv
+        monkeypatch.setattr(home, "Centres", lambda valid, compact: compaction.Centres(valid, compact=False))
+        dense = run()
+    assert compacted.abs().sum() > 0
+    torch.testing.assert_close(compacted, dense, atol=1e-5, rtol=1e-5)

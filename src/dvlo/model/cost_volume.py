@@ -18,6 +18,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from dvlo.model.compaction import Centres, flat_source
 from dvlo.model.neighbors import gather_points, select_knn, select_random_k, window_candidates, window_table
 from dvlo.model.set_conv import PointLevel, shared_mlp
 
@@ -74,30 +75,32 @@ class AttentiveCostVolume(nn.Module):
         L = H * W
         p1 = f1.xyz.reshape(B, 3, L)  # [B, 3, L]
         v1 = f1.valid.reshape(B, L)
-        feat1 = f1.feat.reshape(B, C1, L)  # [B, C1, L]
+        # In eval only f1's valid centres are computed (exact: the others get a zero embedding either way).
+        centres = Centres(v1, compact=not self.training)
+        p, feat = centres.take(p1), centres.take(f1.feat.reshape(B, C1, L))  # [1, 3, M], [1, C1, M]
 
         # Stage 1: K_q nearest f2 points in the window, attention over them.
         table = window_table((H, W), (H, W), self.window, device=p1.device)  # [S, L]
         win = window_candidates(f2.xyz.reshape(B, 3, L), f2.valid.reshape(B, L), p1, table)
         idx, ok = select_knn(win, self.k)  # [B, K, L]
-        ok = ok & v1[:, None]
-        src2 = torch.cat((f2.xyz.reshape(B, 3, L), f2.feat.reshape(B, -1, L)), 1)  # [B, 3+C2, L]
-        nbr = gather_points(src2, idx)  # [B, 3+C2, K, L]
-        geo = geometry(p1, nbr[:, :3])  # [B, 10, K, L]
-        h = self.h_mlp(torch.cat((geo, nbr[:, 3:]), 1), context=feat1)  # [B, 64, K, L] on [geo, f2_q, f1_p]
-        w = masked_softmax(self.attn1(torch.cat((self.geo1(geo), h), 1)), ok)  # [B, 64, K, L]
-        e = (w * h).sum(2)  # [B, 64, L]
+        ok = centres.take(ok & v1[:, None])  # [1, K, M]
+        src2 = flat_source(torch.cat((f2.xyz.reshape(B, 3, L), f2.feat.reshape(B, -1, L)), 1))  # [1, 3+C2, B·L]
+        nbr = gather_points(src2, centres.take_index(idx, L))  # [1, 3+C2, K, M]
+        geo = geometry(p, nbr[:, :3])  # [1, 10, K, M]
+        h = self.h_mlp(torch.cat((geo, nbr[:, 3:]), 1), context=feat)  # [1, 64, K, M] on [geo, f2_q, f1_p]
+        w = masked_softmax(self.attn1(torch.cat((self.geo1(geo), h), 1)), ok)  # [1, 64, K, M]
+        e = centres.put((w * h).sum(2))  # [B, 64, L]
 
         # Stage 2: smooth e over K random f1 neighbours within the radius.
         table2 = window_table((H, W), (H, W), self.stage2_window, device=p1.device)
         win2 = window_candidates(p1, v1, p1, table2, self.stage2_radius)
         idx2, ok2 = select_random_k(win2, self.stage2_k, self.training, self.seed)  # [B, K2, L]
-        ok2 = ok2 & v1[:, None]
-        nbr2 = gather_points(torch.cat((p1, e), 1), idx2)  # [B, 3+64, K2, L]
-        geo2 = geometry(p1, nbr2[:, :3])
-        e_nbr = nbr2[:, 3:]  # [B, 64, K2, L]
-        logits = self.attn2(torch.cat((self.geo2(geo2), e_nbr), 1), context=feat1)  # on [FC(geo), e_nbr, f1_p]
-        out = (masked_softmax(logits, ok2) * e_nbr).sum(2)  # [B, 64, L]
+        ok2 = centres.take(ok2 & v1[:, None])  # [1, K2, M]
+        nbr2 = gather_points(flat_source(torch.cat((p1, e), 1)), centres.take_index(idx2, L))  # [1, 3+64, K2, M]
+        geo2 = geometry(p, nbr2[:, :3])
+        e_nbr = nbr2[:, 3:]  # [1, 64, K2, M]
+        logits = self.attn2(torch.cat((self.geo2(geo2), e_nbr), 1), context=feat)  # on [FC(geo), e_nbr, f1_p]
+        out = centres.put((masked_softmax(logits, ok2) * e_nbr).sum(2))  # [B, 64, L]
         return out.view(B, self.out_ch, H, W)
 
 

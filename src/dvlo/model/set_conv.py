@@ -42,7 +42,7 @@ class SharedMLP(nn.Module):
         per-centre part is multiplied once per centre instead of once per neighbour, and never copied K times.
         """
         B, C, *spatial = x.shape
-        h = x.reshape(B, C, -1)  # [B, C, N]
+        h = x.flatten(2)  # [B, C, N] (flatten, not reshape(B, C, -1): N may be 0, no centre valid)
         for i in range(len(self.convs)):
             w, shift = self._layer_weights(i)
             if i == 0 and context is not None:
@@ -50,7 +50,7 @@ class SharedMLP(nn.Module):
                 per_centre = torch.matmul(w[:, C:], context)  # [B, D, L]
                 if shift is not None:  # eval: the folded shift joins the per-centre term (one pass over h, not two)
                     per_centre = per_centre + shift[:, None]
-                h.view(B, -1, *spatial).add_(per_centre[:, :, None])  # in place: matmul saves no output
+                h.view(B, h.shape[1], *spatial).add_(per_centre[:, :, None])  # in place: matmul saves no output
                 h = self._norm_relu(i, h, None) if shift is None else h.relu_()
             else:
                 h = self._norm_relu(i, torch.matmul(w, h), shift)  # [B, D, N]
@@ -80,14 +80,15 @@ class SharedMLP(nn.Module):
         w, shift = self._layer_weights(0)
         y = torch.matmul(src.transpose(1, 2), w.t())  # [B, N, D]: the first layer, once per source point
         rows = (index.clamp_min(0) + N * torch.arange(B, device=index.device)[:, None, None]).reshape(-1)  # [B·K·L]
-        h = y.reshape(B * N, -1).index_select(0, rows).view(B, K, L, -1)  # [B, K, L, D]
+        D = y.shape[-1]
+        h = y.reshape(B * N, D).index_select(0, rows).view(B, K, L, D)  # [B, K, L, D]
         per_centre = None if centre is None else torch.matmul(centre.transpose(1, 2), w[:, :3].t())[:, None]
         if self.training:  # BN takes batch statistics, which must see empty slots as the zero input they were
             h = (h if per_centre is None else h - per_centre) * m
-            h = self._norm_relu(0, h.view(B * K * L, -1), None)
+            h = self._norm_relu(0, h.view(B * K * L, D), None)
         else:  # empty slots only need to stay out of the max (below); the folded shift joins the centre term
             b = shift if per_centre is None else shift - per_centre  # [D] or [B, 1, L, D]
-            h = (h.add_(b) if inplace else h + b).view(B * K * L, -1).relu_()
+            h = (h.add_(b) if inplace else h + b).view(B * K * L, D).relu_()
         for i in range(1, len(self.convs)):  # [B·K·L, D_i]
             w, shift = self._layer_weights(i)
             if self.training:

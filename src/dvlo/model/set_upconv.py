@@ -10,6 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from dvlo.model.compaction import Centres, flat_source
 from dvlo.model.neighbors import select_random_k, window_candidates, window_table
 from dvlo.model.set_conv import PointLevel, shared_mlp
 
@@ -60,14 +61,16 @@ class SetUpConv(nn.Module):
         Hf, Wf = fine.xyz.shape[-2:]
         L = Hf * Wf
         idx, ok = self.neighbours(coarse, fine) if nbrs is None else nbrs  # [B, K, L] each
-        ctr = fine.xyz.reshape(B, 3, L)  # [B, 3, L]
+        valid = fine.valid.reshape(B, L)
+        centres = Centres(valid, compact=not self.training)  # eval: the valid fine pixels only (exact)
         src = torch.cat((coarse.xyz.reshape(B, 3, Hc * Wc), coarse_feat.reshape(B, C, Hc * Wc)), 1)  # [B, 3+C, Nc]
-        # MLP on [Δxyz, coarse feature] of each slot, its first layer applied to the Nc coarse points before the
+        ctr = centres.take(fine.xyz.reshape(B, 3, L))  # [1, 3, M]
+        # MLP on [Δxyz, coarse feature] of each slot, its first layer applied to the B·Nc coarse points before the
         # gather (a quarter of the fine pixels, and K = 8 slots each)
-        pooled = self.mlp.pooled(src, idx, ok, ctr)  # [B, 64, L]
-        dense = fine.feat.reshape(B, -1, L)  # [B, Cf, L]
-        out = self.mlp2(torch.cat((pooled, dense), 1)[..., None])[..., 0]  # [B, D, L]
-        out = out * fine.valid.reshape(B, 1, L).to(out.dtype)  # invalid fine pixels carry nothing
+        pooled = self.mlp.pooled(flat_source(src), centres.take_index(idx, Hc * Wc), centres.take(ok), ctr)
+        dense = centres.take(fine.feat.reshape(B, -1, L))  # [1, Cf, M]
+        out = self.mlp2(torch.cat((pooled, dense), 1)[..., None])[..., 0]  # [1, D, M]
+        out = centres.put(out * centres.take(valid[:, None]).to(out.dtype))  # [B, D, L]; invalid pixels carry nothing
         return out.view(B, self.out_ch, Hf, Wf)
 
 
