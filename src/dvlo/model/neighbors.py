@@ -37,6 +37,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from dvlo.model.compaction import Centres, flat_source
+
 
 def effective_window(window: tuple[int, int], src_w: int) -> tuple[int, int]:
     """Clamp the window width so wrapped columns never repeat a pixel (largest odd width ≤ src_w)."""
@@ -168,36 +170,57 @@ def window_candidates(
     table: WindowTable,
     radius: float | None = None,
 ) -> Window:
-    """Eligible window slots for each centre.
+    """Eligible window slots for each centre of a downsampling or same-grid window (set conv, cost volume).
 
     `src_xyz` `[B, 3, HW_src]`, `src_valid` `[B, HW_src]`, `ctr_xyz` `[B, 3, L]`, `table` from `window_table`.
     A slot is eligible when it is inside the grid, its source pixel is valid and (if `radius` is given) it lies
     within `radius` of the centre. Ineligible slots always rank after eligible ones by d².
     """
+    if table.upsample:
+        raise ValueError("an upsampling window is searched by upsample_candidates")
     B = src_xyz.shape[0]
     S, L = table.index.shape
     # Selection is discrete, so d² needs no gradient (and the in-place ops below need no autograd history).
     src_xyz, ctr_xyz = src_xyz.detach(), ctr_xyz.detach()
-    if not table.upsample:
-        grid = torch.where(src_valid[:, None], src_xyz, _FAR).view(B, 3, *table.src_hw)  # empty pixels far away
-        slots = window_view(grid, table, _FAR)  # [B, 3, kh, kw, Ho, Wo]
-        ctr = ctr_xyz.view(B, 3, 1, 1, *table.out_hw)
-        # Written into a contiguous [B, kh, kw, Ho, Wo] == [B, S, L] buffer: an elementwise op on the overlapping
-        # view would otherwise pick its output layout from the view's strides.
-        d2 = torch.sub(slots[:, 0], ctr[:, 0], out=src_xyz.new_empty(B, *slots.shape[2:])).square_()
-        d2 += (slots[:, 1] - ctr[:, 1]).square_()
-        d2 += (slots[:, 2] - ctr[:, 2]).square_()
-        d2 = d2.view(B, S, L)
-        ok = d2 <= (radius * radius if radius is not None else _ELIGIBLE_D2)
-        return Window(table.flat.view(1, S, L), ok, d2)
-    flat = table.flat  # [1, 1, S·L]
+    grid = torch.where(src_valid[:, None], src_xyz, _FAR).view(B, 3, *table.src_hw)  # empty pixels far away
+    slots = window_view(grid, table, _FAR)  # [B, 3, kh, kw, Ho, Wo]
+    ctr = ctr_xyz.view(B, 3, 1, 1, *table.out_hw)
+    # Written into a contiguous [B, kh, kw, Ho, Wo] == [B, S, L] buffer: an elementwise op on the overlapping
+    # view would otherwise pick its output layout from the view's strides.
+    d2 = torch.sub(slots[:, 0], ctr[:, 0], out=src_xyz.new_empty(B, *slots.shape[2:])).square_()
+    d2 += (slots[:, 1] - ctr[:, 1]).square_()
+    d2 += (slots[:, 2] - ctr[:, 2]).square_()
+    d2 = d2.view(B, S, L)
+    ok = d2 <= (radius * radius if radius is not None else _ELIGIBLE_D2)
+    return Window(table.flat.view(1, S, L), ok, d2)
+
+
+def upsample_candidates(
+    src_xyz: Tensor,
+    src_valid: Tensor,
+    ctr_xyz: Tensor,
+    table: WindowTable,
+    radius: float,
+    centres: Centres,
+) -> Window:
+    """Eligible slots of an upsampling window (set upconv), for the listed centres only.
+
+    `src_xyz` `[B, 3, HW_src]` (the coarse grid), `src_valid` `[B, HW_src]`, `ctr_xyz` `[B, 3, L]` (the fine
+    grid), `centres` the fine pixels to search for (`Centres`: in eval the valid ones). Returns a Window of
+    `[1, S, M]` whose source indices address the batch items side by side (`flat_source`). The centre of fine pixel
+    (h, w) is coarse pixel (h // s_h, w // s_w), so the slots are not a strided view and are gathered.
+    """
+    B, _, N = src_xyz.shape
+    L = table.index.shape[1]
+    rows = centres.rows if centres.rows is not None else torch.arange(B * L, device=src_xyz.device)  # [M]
+    index = table.index[:, rows % L]  # [S, M] flat coarse pixel of each listed centre's slots, −1 on padded rows
+    flat = index.clamp_min(0) + N * (rows // L)  # [S, M] into the B·N coarse points side by side
+    S, M = flat.shape
     # gather with an expanded index: several times faster on CPU than index_select along the last dim (profiled).
-    nbr = src_xyz.gather(2, flat.expand(B, 3, S * L)).view(B, 3, S, L)  # [B, 3, S, L]
-    d2 = nbr.sub_(ctr_xyz[:, :, None, :]).square_().sum(1)  # [B, S, L]
-    ok = src_valid.gather(1, flat[0].expand(B, S * L)).view(B, S, L) & table.inside  # [B, S, L]
-    if radius is not None:
-        ok = ok & (d2 <= radius * radius)
-    return Window(flat.view(1, S, L), ok, d2.masked_fill_(~ok, torch.inf))
+    nbr = flat_source(src_xyz.detach()).gather(2, flat.view(1, 1, S * M).expand(1, 3, S * M)).view(1, 3, S, M)
+    d2 = nbr.sub_(centres.take(ctr_xyz.detach())[:, :, None]).square_().sum(1)  # [1, S, M]
+    ok = (src_valid.reshape(-1)[flat] & (index >= 0))[None] & (d2 <= radius * radius)  # [1, S, M]
+    return Window(flat[None], ok, d2.masked_fill_(~ok, torch.inf))
 
 
 def select_random_k(win: Window, k: int, training: bool, seed: int = 0) -> tuple[Tensor, Tensor]:
@@ -265,6 +288,7 @@ __all__ = [
     "select_knn",
     "select_random_k",
     "strided_centres",
+    "upsample_candidates",
     "window_candidates",
     "window_table",
     "window_view",
