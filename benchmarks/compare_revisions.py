@@ -13,7 +13,8 @@ time per frame (all threads summed: less disturbed by other jobs than wall time)
 this checkout to the base. It also checks that both trees predict the same poses. `--mode train` times instead one
 optimiser step (forward, loss, backward, Adam) on a batch of two pairs in training mode, and compares the losses.
 `--mode fusers` times the four Local Fusers alone (eval, no grad) on the inputs each frame gave them while it was
-streamed, and compares the sums of their outputs.
+streamed, and compares the sums of their outputs. Both trees run with glibc keeping freed memory, as the `dvlo`
+command runs (`--malloc default`: glibc's own thresholds), set through glibc's environment so any revision gets it.
 """
 
 from __future__ import annotations
@@ -124,8 +125,11 @@ def _train_step(model, drive, scans, images, finest_level):
     return step
 
 
-def run_child(tree: Path, config: str, threads: int, mode: str, local_fusion: str, finest_level: int) -> dict:
+def run_child(tree: Path, config: str, threads: int, mode: str, local_fusion: str, finest_level: int,
+              keep_memory: bool) -> dict:
     env = {**os.environ, "PYTHONPATH": str(tree / "src"), "OMP_NUM_THREADS": str(threads)}
+    if keep_memory:  # what dvlo.machine.keep_freed_memory sets, as glibc's environment tunables (any revision)
+        env.update(MALLOC_MMAP_THRESHOLD_=str(1 << 30), MALLOC_TRIM_THRESHOLD_=str(1 << 30))
     cmd = [sys.executable, __file__, "--child", "--config", config, "--threads", str(threads), "--mode", mode,
            "--local-fusion", local_fusion, "--finest-level", str(finest_level)]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
@@ -145,6 +149,9 @@ def main() -> None:
                     help="the model's Local Fuser (default: the paper's cluster)")
     ap.add_argument("--finest-level", type=int, default=0,
                     help="stream mode: stop the refinement at this level (the early exit of `dvlo odometry`)")
+    ap.add_argument("--malloc", choices=("keep", "default"), default="keep",
+                    help="keep (both trees): glibc keeps freed memory, as the dvlo command sets it; default: "
+                         "glibc's own thresholds")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -171,7 +178,7 @@ def main() -> None:
             for r in range(args.rounds):
                 for side, tree in (("base", base_tree), ("this", REPO)):
                     rounds[side].append(run_child(tree, args.config, args.threads, args.mode, args.local_fusion,
-                                                   args.finest_level))
+                                                   args.finest_level, args.malloc == "keep"))
                 print(f"round {r + 1}/{args.rounds}: base {rounds['base'][-1]['cpu']:.1f}, this checkout "
                       f"{rounds['this'][-1]['cpu']:.1f} CPU ms/{unit}", file=sys.stderr)
             steal = steal_share(counters, cpu_counters())
@@ -189,7 +196,8 @@ def main() -> None:
           f"{args.config} config ({args.local_fusion} Local Fuser), {args.mode} mode"
           f"{f', exit at l{args.finest_level}' if args.finest_level else ''}, "
           f"{len(ORDER) - WARMUP} timed {unit}s after {WARMUP} warm-up, "
-          f"{args.rounds} rounds; host steal {format_steal(steal)} of the machine's CPU time")
+          f"{args.rounds} rounds; host steal {format_steal(steal)} of the machine's CPU time; malloc "
+          f"{'keeps freed memory' if args.malloc == 'keep' else 'with glibc defaults'}")
     print(f"| tree | CPU ms/{unit} per round | median CPU ms/{unit} | median wall ms/{unit} |")
     print("|---|---|---|---|")
     this = f"this checkout ({head}{' + uncommitted changes' if dirty else ''})"

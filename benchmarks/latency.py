@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dvlo.machine import cpu_counters, cpu_name, format_steal, steal_share
+from dvlo.machine import cpu_counters, cpu_name, format_steal, keep_freed_memory, steal_share
 
 REPO = Path(__file__).resolve().parents[1]
 RAW_DATE = REPO.parent / "shared" / "data" / "kitti-raw-mini" / "2011_09_26"
@@ -140,7 +140,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--quick", action="store_true", help="smoke run: 3 timed frames, 1 warm-up")
     ap.add_argument("--config", choices=("paper", "small"), default="paper", help="model preset (default: paper)")
+    ap.add_argument("--malloc", choices=("keep", "default"), default="keep",
+                    help="keep: glibc keeps freed memory for reuse, as the dvlo command does "
+                         "(dvlo.machine.keep_freed_memory); default: glibc's own thresholds")
     args = ap.parse_args(argv)
+    kept = args.malloc == "keep" and keep_freed_memory()
     if args.quick:
         args.frames, args.warmup = 3, 1
     if args.threads:
@@ -186,7 +190,8 @@ def main(argv: list[str] | None = None) -> None:
           + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""))
     print(f"torch {torch.__version__}; {args.frames} timed frames after {args.warmup} warm-up; "
           f"{len(scans)} real frames of {DRIVE} replayed; scans of {min(len(s) for s in scans)}-"
-          f"{max(len(s) for s in scans)} points; process RSS before the models: {base_rss:.0f} MiB")
+          f"{max(len(s) for s in scans)} points; process RSS before the models: {base_rss:.0f} MiB; malloc: "
+          + ("freed memory kept (keep_freed_memory)" if kept else "glibc's default thresholds"))
     print()
     print("| method | median ms/frame | p90 ms/frame | median CPU ms/frame | "
           "Local Fusers ms/frame (CPU time; CUDA: events) | peak RSS MiB (cumulative) | peak GPU MiB | "

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import platform
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -135,6 +139,34 @@ def test_host_steal_from_proc_stat(tmp_path):
     assert cpu_counters(tmp_path / "missing") is None
     assert steal_share(None, after) is None and format_steal(None) == "-"
     assert steal_share(after, after) is None  # no time passed: no share
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="mallopt thresholds are glibc's")
+def test_keep_freed_memory_reuses_large_blocks():
+    """With freed memory kept, a 64 MB block malloc'ed again reuses its pages, where glibc's default (mmap above its
+    32 MB maximum threshold, munmap on free) faults all 16384 of its 4 KiB pages in every time."""
+    code = (
+        "import ctypes, resource\n"
+        "from dvlo.machine import keep_freed_memory\n"
+        "kept = keep_freed_memory()\n"
+        "libc = ctypes.CDLL('libc.so.6')\n"
+        "libc.malloc.restype = ctypes.c_void_p\n"
+        "libc.free.argtypes = [ctypes.c_void_p]\n"
+        "def block():\n"
+        "    p = libc.malloc(64 << 20); ctypes.memset(p, 1, 64 << 20); libc.free(p)\n"
+        "block()\n"
+        "f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
+        "for _ in range(4): block()\n"
+        "print(kept, (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / 4)\n"
+    )
+    results = {}
+    for setting in ("1", "0"):  # DVLO_KEEP_FREED_MEMORY=0 turns it off
+        env = {**os.environ, "DVLO_KEEP_FREED_MEMORY": setting}
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+        kept, faults = out.stdout.split()
+        results[setting] = (kept == "True", float(faults))
+    assert results["1"][0] and not results["0"][0]
+    assert results["1"][1] < 100 and results["0"][1] > 16000
 
 
 # --- bad input: one line naming the file and the problem, exit 2 ------------------------------------------

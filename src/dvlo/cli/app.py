@@ -29,3 +29,6 @@ def root(
     version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
 ) -> None:
     """DVLO: deep visual-LiDAR odometry (ECCV 2024) in pure PyTorch."""
+    from dvlo.machine import keep_freed_memory
+
+    keep_freed_memory()  # reuse freed tensor memory instead of re-faulting it in every frame (DVLO_KEEP_FREED_MEMORY=0: off)
