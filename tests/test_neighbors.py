@@ -12,6 +12,7 @@ from dvlo.model.neighbors import (
     gather_points,
     select_knn,
     select_random_k,
+    upsample_candidates,
     window_candidates,
     window_table,
 )
@@ -197,3 +198,30 @@ def test_invalid_everywhere_gives_no_selection():
     win = window_candidates(xyz.reshape(1, 3, -1), valid.reshape(1, -1), xyz.reshape(1, 3, -1), table, 1.0)
     for sel in (select_random_k(win, 4, training=True), select_random_k(win, 4, training=False), select_knn(win, 4)):
         assert not sel[1].any()
+
+
+@pytest.mark.parametrize("compact", [True, False])
+def test_upsample_search_of_listed_centres_matches_brute_force(compact):
+    """The set upconv's search (centre (h // s_h, w // s_w) in the coarse grid) for a list of fine pixels: each
+    listed pixel's eligible slots are the valid coarse pixels of its window within the radius, its picks are
+    among them, and the indices address the batch items side by side."""
+    from dvlo.model.compaction import Centres
+
+    B, (Hc, Wc), (Hf, Wf), radius = 2, (4, 7), (8, 14), 3.0
+    coarse, coarse_valid = random_grid(B, Hc, Wc, seed=21)
+    fine, fine_valid = random_grid(B, Hf, Wf, seed=22)
+    table = window_table((Hc, Wc), (Hf, Wf), (3, 5), (2, 2), upsample=True)
+    centres = Centres(fine_valid.reshape(B, -1), compact)
+    win = upsample_candidates(coarse.reshape(B, 3, -1), coarse_valid.reshape(B, -1), fine.reshape(B, 3, -1), table,
+                              radius, centres)
+    rows = centres.rows.tolist() if compact else list(range(B * Hf * Wf))
+    assert win.ok.shape == (1, table.index.shape[0], len(rows))
+    ref = brute_eligible(coarse, coarse_valid, fine, table.index, radius)  # {(b, l): flat coarse pixels}
+    idx, ok = select_random_k(win, 3, training=False, seed=0)  # [1, K, M]
+    N = Hc * Wc
+    for m, row in enumerate(rows):
+        b, l = divmod(row, Hf * Wf)
+        eligible = {b * N + i for i in ref[(b, l)]}
+        assert {i for i, o in zip(win.index[0, :, m].tolist(), win.ok[0, :, m].tolist()) if o} == eligible
+        chosen = [i for i, o in zip(idx[0, :, m].tolist(), ok[0, :, m].tolist()) if o]
+        assert set(chosen) <= eligible and len(chosen) == min(3, len(eligible))

@@ -29,7 +29,7 @@ def odometry_cmd(
     frames: int = typer.Option(None, "--frames", help="Only the first N frames."),
     finest_level: int = typer.Option(
         0, "--finest-level", min=0, max=3,
-        help="DVLO: stop the pose refinement at this level (0: the paper's; 1 skips the l0 refinement: about half "
+        help="DVLO: stop the pose refinement at this level (0: the paper's; 1 skips the l0 refinement: a third of "
         "the CPU time, and less accurate where the checkpoint's l0 refinement refines).",
     ),
 ) -> None:

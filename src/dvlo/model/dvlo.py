@@ -145,8 +145,8 @@ class DVLO(nn.Module):
 
         `finest_level` > 0 stops the refinement early (an inference-time speed option, not the paper's): the
         output then holds levels finest_level..3 and `matrix` is the pose of level `finest_level`. Every level's
-        pose is trained by the multi-level loss, so the early exit needs no retraining. The l0 refinement is about
-        half the paper network's CPU time, but it is where a checkpoint that measures the motion gets most of its
+        pose is trained by the multi-level loss, so the early exit needs no retraining. The l0 refinement is a third
+        of the paper network's CPU time (at 2 threads, 122 of 183 ms without it), but it is where a checkpoint that measures the motion gets most of its
         accuracy (`benchmarks/motion_probe.py` reports each level's error; README, latency).
         """
         check_finest_level(finest_level)

@@ -48,12 +48,11 @@ def effective_window(window: tuple[int, int], src_w: int) -> tuple[int, int]:
 
 
 class WindowTable(NamedTuple):
-    """A window as flat source indices, with the two derived forms every search needs, computed once and cached,
-    and its geometry (for the strided-view search)."""
+    """A window as flat source indices, with the clamped form the strided search returns, computed once and
+    cached, and its geometry (for the strided-view search)."""
 
     index: Tensor  # [S, L] long flat source pixel, −1 on padded rows
-    flat: Tensor  # [1, 1, S·L] the same, clamped to 0 (ready for gather; padded slots are masked by `inside`)
-    inside: Tensor  # [S, L] bool: slot inside the grid
+    flat: Tensor  # [1, 1, S·L] the same, clamped to 0 (ready for gather; padded slots are never eligible)
     src_hw: tuple[int, int]
     out_hw: tuple[int, int]
     window: tuple[int, int]  # effective (kh, kw), see `effective_window`
@@ -93,8 +92,7 @@ def _build_table(src_hw, out_hw, window, stride, upsample, device) -> WindowTabl
     flat = rows * ws + cols  # [kh, kw, Ho, Wo]
     inside = (rows >= 0) & (rows < hs)  # rows are zero-padded, never wrapped
     flat = torch.where(inside, flat, torch.full_like(flat, -1)).reshape(kh * kw, ho * wo).contiguous()  # [S, L]
-    return WindowTable(flat, flat.clamp_min(0).reshape(1, 1, -1), flat >= 0, (hs, ws), (ho, wo), (kh, kw), (sh, sw),
-                       upsample)
+    return WindowTable(flat, flat.clamp_min(0).reshape(1, 1, -1), (hs, ws), (ho, wo), (kh, kw), (sh, sw), upsample)
 
 
 def window_table(
