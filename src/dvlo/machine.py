@@ -36,20 +36,16 @@ def keep_freed_memory() -> bool:
     threshold (at most 32 MB, which the image branch's maps at the paper size exceed) with mmap and unmaps it on
     free, so such a tensor costs a page fault per 4 KiB page each time it is allocated. On the streaming step that
     was 1000-7000 faults a frame, depending on the heap's history, and `benchmarks/latency.py` ran the paper network
-    at 115-138 ms a frame where the same code ran 96-98 ms with this setting (README, latency). With both thresholds
+    at 111-138 ms a frame where the same code ran 91-98 ms with this setting (README, latency). With both thresholds
     at 1 GiB the freed blocks stay in the heap and the next frame reuses most of their pages. The RSS stays at its
     peak instead of falling between frames. A process-wide setting: the `dvlo` command applies it unless
     DVLO_KEEP_FREED_MEMORY=0; library users call it once. No effect (False) off glibc.
     """
-    if os.environ.get("DVLO_KEEP_FREED_MEMORY", "1") == "0":
+    if os.environ.get("DVLO_KEEP_FREED_MEMORY", "1") == "0" or platform.libc_ver()[0] != "glibc":
         return False
-    name = ctypes.util.find_library("c")
     try:
-        libc = ctypes.CDLL(name) if name else None
-    except OSError:
-        return False
-    mallopt = getattr(libc, "mallopt", None)
-    if mallopt is None or platform.libc_ver()[0] != "glibc":
+        mallopt = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").mallopt
+    except (OSError, AttributeError):
         return False
     return bool(mallopt(_M_MMAP_THRESHOLD, _KEEP_BYTES)) and bool(mallopt(_M_TRIM_THRESHOLD, _KEEP_BYTES))
 
