@@ -187,7 +187,7 @@ def test_centres_take_and_put_round_trip():
     x = torch.randn(2, 5, 9)  # [B, C, L]
     for compact in (True, False):
         centres = Centres(valid, compact)
-        assert centres.count == (int(valid.sum()) if compact else 18)
+        assert centres.take(x).shape == (1, 5, int(valid.sum()) if compact else 18)
         back = centres.put(centres.take(x))  # [B, C, L]
         torch.testing.assert_close(back, x * valid[:, None] if compact else x)
         src = torch.randn(2, 4, 6)  # [B, C, N]

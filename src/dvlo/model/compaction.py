@@ -26,10 +26,6 @@ class Centres:
         # nonzero is a CPU-GPU sync point on CUDA; a dense batch (compact=False) needs none.
         self.rows: Tensor | None = flat.nonzero().squeeze(1) if compact else None  # [M] into B·L
 
-    @property
-    def count(self) -> int:
-        return self.B * self.L if self.rows is None else self.rows.numel()
-
     def take(self, x: Tensor) -> Tensor:
         """Per-centre values `[B, C, L]` -> `[1, C, M]`."""
         C = x.shape[1]
