@@ -41,11 +41,13 @@ def keep_freed_memory() -> bool:
     peak instead of falling between frames. A process-wide setting: the `dvlo` command applies it unless
     DVLO_KEEP_FREED_MEMORY=0; library users call it once. No effect (False) off glibc.
     """
-    if os.environ.get("DVLO_KEEP_FREED_MEMORY", "1") == "0" or platform.libc_ver()[0] != "glibc":
+    if os.environ.get("DVLO_KEEP_FREED_MEMORY", "1") == "0":
         return False
-    try:
+    try:  # confstr answers at once (platform.libc_ver reads the interpreter's binary: 4 ms at every start)
+        if not (os.confstr("CS_GNU_LIBC_VERSION") or "").startswith("glibc"):
+            return False
         mallopt = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").mallopt
-    except (OSError, AttributeError):
+    except (ValueError, OSError, AttributeError):  # no such confstr name off glibc; no libc or no mallopt
         return False
     return bool(mallopt(_M_MMAP_THRESHOLD, _KEEP_BYTES)) and bool(mallopt(_M_TRIM_THRESHOLD, _KEEP_BYTES))
 
