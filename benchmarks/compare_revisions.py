@@ -129,7 +129,9 @@ def run_child(tree: Path, config: str, threads: int, mode: str, local_fusion: st
               keep_memory: bool) -> dict:
     env = {**os.environ, "PYTHONPATH": str(tree / "src"), "OMP_NUM_THREADS": str(threads)}
     if keep_memory:  # what dvlo.machine.keep_freed_memory sets, as glibc's environment tunables (any revision)
-        env.update(MALLOC_MMAP_THRESHOLD_=str(1 << 30), MALLOC_TRIM_THRESHOLD_=str(1 << 30))
+        from dvlo.machine import KEEP_FREED_BYTES
+
+        env.update(MALLOC_MMAP_THRESHOLD_=str(KEEP_FREED_BYTES), MALLOC_TRIM_THRESHOLD_=str(KEEP_FREED_BYTES))
     cmd = [sys.executable, __file__, "--child", "--config", config, "--threads", str(threads), "--mode", mode,
            "--local-fusion", local_fusion, "--finest-level", str(finest_level)]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)

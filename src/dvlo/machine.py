@@ -11,7 +11,7 @@ from pathlib import Path
 # glibc mallopt parameters (malloc.h)
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
-_KEEP_BYTES = 1 << 30
+KEEP_FREED_BYTES = 1 << 30  # both thresholds of keep_freed_memory
 
 
 def cpu_name() -> str:
@@ -49,7 +49,7 @@ def keep_freed_memory() -> bool:
         mallopt = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").mallopt
     except (ValueError, OSError, AttributeError):  # no such confstr name off glibc; no libc or no mallopt
         return False
-    return bool(mallopt(_M_MMAP_THRESHOLD, _KEEP_BYTES)) and bool(mallopt(_M_TRIM_THRESHOLD, _KEEP_BYTES))
+    return bool(mallopt(_M_MMAP_THRESHOLD, KEEP_FREED_BYTES)) and bool(mallopt(_M_TRIM_THRESHOLD, KEEP_FREED_BYTES))
 
 
 def cpu_counters(stat: str | Path = "/proc/stat") -> tuple[int, int] | None:

@@ -31,4 +31,5 @@ def root(
     """DVLO: deep visual-LiDAR odometry (ECCV 2024) in pure PyTorch."""
     from dvlo.machine import keep_freed_memory
 
-    keep_freed_memory()  # reuse freed tensor memory instead of re-faulting it in every frame (DVLO_KEEP_FREED_MEMORY=0: off)
+    # Reuse freed tensor memory instead of faulting it in again every frame (DVLO_KEEP_FREED_MEMORY=0: off).
+    keep_freed_memory()

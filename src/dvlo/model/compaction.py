@@ -33,8 +33,9 @@ class Centres:
         return (flat if self.rows is None else flat.index_select(1, self.rows))[None]
 
     def take_index(self, index: Tensor, n_src: int) -> Tensor:
-        """Neighbour indices `[B, K, L]` into each batch item's n_src source points (−1: none) -> `[1, K, M]` into
-        the flattened `[1, C, B·n_src]` of `flat_source`; −1 reads point 0 of its own item, as `gather_points` does."""
+        """Neighbour indices `[B, K, L]` into each batch item's n_src source points (−1: none) -> `[1, K, M]`
+        into the flattened `[1, C, B·n_src]` of `flat_source`; −1 reads point 0 of its own item, as `gather_points`
+        does."""
         offset = n_src * torch.arange(self.B, device=index.device)[:, None, None]  # [B, 1, 1]
         return self.take(index.clamp_min(0) + offset)
 

@@ -146,8 +146,9 @@ class DVLO(nn.Module):
         `finest_level` > 0 stops the refinement early (an inference-time speed option, not the paper's): the
         output then holds levels finest_level..3 and `matrix` is the pose of level `finest_level`. Every level's
         pose is trained by the multi-level loss, so the early exit needs no retraining. The l0 refinement is a third
-        of the paper network's CPU time (at 2 threads, 122 of 183 ms without it), but it is where a checkpoint that measures the motion gets most of its
-        accuracy (`benchmarks/motion_probe.py` reports each level's error; README, latency).
+        of the paper network's CPU time (at 2 threads, 122 of 183 ms without it), but it is where a checkpoint
+        that measures the motion gets most of its accuracy (`benchmarks/motion_probe.py` reports each level's
+        error; README, latency).
         """
         check_finest_level(finest_level)
         cost = self.cost_volume(f1[2], f2[2])  # cost volume at l2, no warp: [B, 64, H2, W2]
