@@ -155,6 +155,40 @@ def test_shared_mlp_pooled_equals_gather_first(training, k, centres):
             torch.testing.assert_close(mlp.pooled(src, index, ok), want_no_centre, atol=1e-4, rtol=1e-4)
 
 
+@pytest.mark.parametrize("dim", [1, 2])
+def test_max_of_relu_gradient_through_the_relu_equals_amax(dim):
+    """`max_of_relu`'s one-pass backward gives each slot equal to the max the whole gradient instead of a share;
+    behind the ReLU it is fed by, whose zeros are the only ties, the gradients equal `amax`'s. Empty slots (zeroed
+    by a mask, as the set convs do) and centres with no positive slot included."""
+    from dvlo.model.set_conv import max_of_relu
+
+    torch.manual_seed(0)
+    z = torch.randn(2, 6, 9, 11, requires_grad=True)
+    ok = (torch.rand(2, 6, 9, 11) > 0.4).to(z.dtype)
+    ok[0, :, :, 0] = 0.0  # one centre with no slot
+    g = torch.randn(z.amax(dim).shape)
+    grads = [torch.autograd.grad(f(z.relu() * ok, dim), z, g)[0] for f in (max_of_relu, torch.amax)]
+    torch.testing.assert_close(grads[0], grads[1], rtol=0, atol=0)
+    torch.testing.assert_close(max_of_relu(z.relu(), dim), z.relu().amax(dim), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_channel_matmul_equals_matmul(batch):
+    """W·x per position, value and both gradients, for the one-item (mm) and the batched (bmm) form."""
+    from dvlo.model.set_conv import channel_matmul
+
+    torch.manual_seed(0)
+    w = torch.randn(8, 20, requires_grad=True)
+    x = torch.randn(batch, 12, 17, requires_grad=True)
+    g = torch.randn(batch, 8, 17)
+    w_part = w[:, 4:16]  # a column slice, as the context path uses, is not contiguous
+    outs = [channel_matmul(w_part, x), torch.matmul(w_part, x)]
+    grads = [torch.autograd.grad(y, (w, x), g) for y in outs]
+    torch.testing.assert_close(outs[0], outs[1])
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b)
+
+
 def test_image_pyramid_eval_folds_batch_norm():
     """The eval path (BN folded into the conv, channels-last memory) gives what conv + BN + ReLU give unfolded, on
     a planar input and on the channels-last batch `batch_frames` builds."""

@@ -46,14 +46,14 @@ class SharedMLP(nn.Module):
         for i in range(len(self.convs)):
             w, shift = self._layer_weights(i)
             if i == 0 and context is not None:
-                h = torch.matmul(w[:, :C], h)  # [B, D, K·L]
-                per_centre = torch.matmul(w[:, C:], context)  # [B, D, L]
+                h = channel_matmul(w[:, :C], h)  # [B, D, K·L]
+                per_centre = channel_matmul(w[:, C:], context)  # [B, D, L]
                 if shift is not None:  # eval: the folded shift joins the per-centre term (one pass over h, not two)
                     per_centre = per_centre + shift[:, None]
                 h.view(B, h.shape[1], *spatial).add_(per_centre[:, :, None])  # in place: matmul saves no output
                 h = self._norm_relu(i, h, None) if shift is None else h.relu_()
             else:
-                h = self._norm_relu(i, torch.matmul(w, h), shift)  # [B, D, N]
+                h = self._norm_relu(i, channel_matmul(w, h), shift)  # [B, D, N]
         return h.view(B, self.out_ch, *spatial)
 
     def pooled(self, src: Tensor, index: Tensor, ok: Tensor, centre: Tensor | None = None) -> Tensor:
@@ -97,7 +97,7 @@ class SharedMLP(nn.Module):
                 h = torch.addmm(shift, h, w.t()).relu_()  # the shift added inside the matmul, not in a pass
         h = h.view(B, K, L, self.out_ch)
         h = h.mul_(m) if inplace else h * m  # ReLU output ≥ 0: zeroing the empty slots excludes them from the max
-        return h.amax(1).transpose(1, 2).contiguous()  # [B, D, L]
+        return max_of_relu(h, 1).transpose(1, 2).contiguous()  # [B, D, L]
 
     def _layer_weights(self, i: int) -> tuple[Tensor, Tensor | None]:
         """Layer i's 1×1 conv as a matrix `[D, C]`, BN folded in eval (W' = γ/σ·W), and the folded shift b'."""
@@ -119,6 +119,18 @@ class SharedMLP(nn.Module):
         return h.relu_()
 
 
+def channel_matmul(w: Tensor, x: Tensor) -> Tensor:
+    """`w` `[D, C]` applied to every position of `x` `[B, C, N]` -> `[B, D, N]`.
+
+    `torch.matmul` of a matrix and a batch transposes both and copies x into rows first, and its backward
+    reduces the broadcast matrix slowly: profiled in training, a quarter of the step's copies, and 2-5× the time
+    of `mm` (B = 1, the eval and flattened layouts) or `bmm` on the expanded matrix (benchmarks in README).
+    """
+    if x.shape[0] == 1:
+        return torch.mm(w, x[0])[None]
+    return torch.bmm(w.expand(x.shape[0], -1, -1), x)
+
+
 def transform_first(n_src: int, channels: int, k: int, centres: int) -> bool:
     """Whether `SharedMLP.pooled` applies the first layer before the gather: when multiplying the N source points
     and gathering D-wide rows (N·C·D + K·L·D) is cheaper than gathering C-wide slots and multiplying them all
@@ -138,7 +150,36 @@ def masked_max(x: Tensor, ok: Tensor) -> Tensor:
     """
     m = ok[:, None].to(x.dtype)
     x = x * m if torch.is_grad_enabled() else x.mul_(m)  # in place only where autograd does not need x
-    return x.amax(2)  # [B, C, L]
+    return max_of_relu(x, 2)  # [B, C, L]
+
+
+class _MaxOfReLU(torch.autograd.Function):
+    """`amax` over one axis, with a backward of one pass: the gradient goes to every slot equal to the max.
+
+    `amax`'s own backward also counts the tied slots and splits the gradient between them, in five passes over the
+    slots and a copy (profiled: with the copy that followed it, about 8 % of a small preset training step). Here
+    the ties are zeros from the ReLU (empty slots, inactive channels), whose gradient the ReLU stops either way;
+    equal positive values at two slots of one centre would need two identical neighbours.
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor, dim: int) -> Tensor:
+        y = x.amax(dim)
+        ctx.save_for_backward(x, y)
+        ctx.dim = dim
+        return y
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None]:
+        x, y = ctx.saved_tensors
+        return torch.where(x == y.unsqueeze(ctx.dim), grad.unsqueeze(ctx.dim), 0.0), None
+
+
+def max_of_relu(x: Tensor, dim: int) -> Tensor:
+    """Max over `dim` of a ReLU output (x ≥ 0); the same values as `amax`, with a faster backward (`_MaxOfReLU`)."""
+    if torch.is_grad_enabled() and x.requires_grad:
+        return _MaxOfReLU.apply(x, dim)
+    return x.amax(dim)
 
 
 @dataclass

@@ -14,15 +14,19 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from dvlo.data.kitti import KittiOdometrySequence
 from dvlo.data.pairs import OdometryPairs, PairSample
 from dvlo.errors import DvloInputError
 from dvlo.fileio import write_text_atomic
+from dvlo.model.config import PRESETS, DVLOConfig
+from dvlo.model.inputs import FrameBatch, batch_frames
 from dvlo.train.config import TrainConfig, resolve_config
 from dvlo.train.distributed import DistInfo, barrier, device_for, init_distributed, shutdown
 from dvlo.train.logger import RunLogger
@@ -34,10 +38,8 @@ LOG_FIELDS = ["epoch", "lr", "loss", "k_x", "k_q"] + [f"l{l}_{k}" for l in range
     "pairs_per_s", "val_t_rel", "val_r_rel", "val_ate"]
 
 
-def resolve_model_config(spec: str):
+def resolve_model_config(spec: str) -> DVLOConfig:
     """`paper`, `small`, or a JSON file of DVLOConfig fields."""
-    from dvlo.model.config import PRESETS, DVLOConfig
-
     return resolve_config(spec, PRESETS, DVLOConfig.from_json, "model")
 
 
@@ -47,8 +49,38 @@ def lr_at_epoch(cfg: TrainConfig, epoch: int) -> float:
     return max(o.lr * o.lr_decay ** (epoch // o.lr_step_epochs), o.lr_min)
 
 
-def collate(samples: list[PairSample]) -> list[PairSample]:
-    return samples  # frames of different N are padded by dvlo.model.inputs.batch_frames
+@dataclass
+class PairBatch:
+    """A training step's pairs, as the network takes them."""
+
+    source: FrameBatch  # frames i (f1)
+    target: FrameBatch  # frames i − 1 (f2)
+    T_gt: Tensor  # [B, 4, 4] source LiDAR -> target LiDAR
+
+    def __len__(self) -> int:
+        return self.T_gt.shape[0]
+
+    def to(self, device: torch.device) -> "PairBatch":
+        return PairBatch(self.source.to(device), self.target.to(device), self.T_gt.to(device))
+
+
+class PairCollate:
+    """`list[PairSample]` -> `PairBatch`: a DataLoader collate_fn, so that padding the scans and resizing and
+    normalising the images run in the loader process, beside the training step (profiled: about 8 % of a small
+    preset step when the main process did it). Frames of different N are padded by `batch_frames`."""
+
+    def __init__(self, model_cfg: DVLOConfig) -> None:
+        self.model_cfg = model_cfg
+
+    def __call__(self, samples: list[PairSample]) -> PairBatch:
+        calibs = [s.calib for s in samples]
+
+        def frames(xyz: str, image: str, aug: str) -> FrameBatch:
+            return batch_frames([getattr(s, xyz) for s in samples], [getattr(s, image) for s in samples], calibs,
+                                self.model_cfg, aug=np.stack([getattr(s, aug) for s in samples]))
+
+        T_gt = torch.as_tensor(np.stack([s.T_gt for s in samples]), dtype=torch.float32)
+        return PairBatch(frames("xyz1", "image1", "aug1"), frames("xyz2", "image2", "aug2"), T_gt)
 
 
 class Trainer(EpochLoop):
@@ -70,7 +102,7 @@ class Trainer(EpochLoop):
             raise DvloInputError(Path(cfg.data), f"sequences {sorted(overlap)} are in both --train and --val")
         self.show_progress = progress and self.dist.is_main
         self.train_data = OdometryPairs(train_seqs, cfg.augment, seed=cfg.seed, pairing=cfg.pairing)
-        self.collate = collate
+        self.collate = PairCollate(self.model_cfg)
         self.sampler = EpochSampler(len(self.train_data), cfg.seed, self.dist.rank, self.dist.world)
         self.steps_per_epoch = len(self.sampler) // cfg.batch_size
         if self.steps_per_epoch == 0:
@@ -140,17 +172,10 @@ class Trainer(EpochLoop):
                 "train": self.cfg.train, "val": self.cfg.val}
 
     # ---- one step --------------------------------------------------------------------------------------------
-    def train_step(self, samples: list[PairSample]) -> dict[str, float]:
-        from dvlo.model.inputs import batch_frames
-
-        calibs = [s.calib for s in samples]
-        source = batch_frames([s.xyz1 for s in samples], [s.image1 for s in samples], calibs, self.model_cfg,
-                              aug=np.stack([s.aug1 for s in samples]), device=self.device)
-        target = batch_frames([s.xyz2 for s in samples], [s.image2 for s in samples], calibs, self.model_cfg,
-                              aug=np.stack([s.aug2 for s in samples]), device=self.device)
-        T_gt = torch.as_tensor(np.stack([s.T_gt for s in samples]), dtype=torch.float32, device=self.device)
-        out = self.ddp(source, target)
-        loss, parts = self.model.compute_loss(out, T_gt)
+    def train_step(self, batch: PairBatch) -> dict[str, float]:
+        batch = batch.to(self.device)
+        out = self.ddp(batch.source, batch.target)
+        loss, parts = self.model.compute_loss(out, batch.T_gt)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.cfg.optim.grad_clip is not None:
@@ -187,8 +212,8 @@ class Trainer(EpochLoop):
         for group in self.optimizer.param_groups:
             group["lr"] = lr_at_epoch(self.cfg, self.epoch)
 
-    def _pairs_in(self, samples: list[PairSample]) -> int:
-        return len(samples) * self.dist.world
+    def _pairs_in(self, batch: PairBatch) -> int:
+        return len(batch) * self.dist.world
 
     def _lr_fields(self) -> dict[str, float]:
         return {"lr": self.optimizer.param_groups[0]["lr"]}
