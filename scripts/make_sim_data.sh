@@ -4,7 +4,8 @@
 # Training: 00-06 replay the first 150 frames of the real KITTI trajectories 00-06 (../shared/data), 08-10 drive
 # the bicycle model, 11-14 replay later stretches of 00, 02 and 05, 15-18 drive the bicycle model, 26-33 mix both;
 # validation: 07 (seed 1, the trainer's selector of runs 1-4), 19 and 25 (seeds 2001-2002, added after run 3 to
-# choose between runs; `--val 07,19,25`). Test: 21-24, seeds 3001-3004, used by no training run and no choice.
+# choose between runs; `--val 07,19,25`) and 39-42 (seeds 2003-2006, added for run 16). Test: 21-24, seeds
+# 3001-3004, used by no training run and no choice.
 # About 1 CPU-second a frame: ~75 min for the 3900 training and 450 validation frames
 # and ~15 min for the 800 test frames on 2 cores.
 set -euo pipefail
@@ -50,6 +51,12 @@ done
 # Extra validation worlds (seeds used by no training sequence): 19 replays KITTI 03 from frame 300, 25 a highway.
 replay "$TRAIN" 19 03 300 urban 2001
 drive "$TRAIN" 25 highway 2002
+# Four more validation drives (added for run 16, 2026-12-17: three sequences were a noisy selector), one per preset
+# that 07, 19 and 25 lack or share, seeds 2003-2006: `--val 07,19,25,39-42`.
+for spec in 39:urban:2003 40:suburban:2004 41:tunnel:2005 42:mixed:2006; do
+  IFS=: read -r seq preset seed <<< "$spec"
+  drive "$TRAIN" "$seq" "$preset" "$seed"
+done
 for spec in 21:3001:urban 22:3002:suburban 23:3003:highway 24:3004:tunnel; do
   IFS=: read -r seq seed preset <<< "$spec"
   [ -f "$TEST/poses/$seq.txt" ] || "$DVLO" simulate --out "$TEST" --sequences "$seq" --frames 200 --seed "$seed" \

@@ -50,7 +50,7 @@ class SharedMLP(nn.Module):
                 per_centre = channel_matmul(w[:, C:], context)  # [B, D, L]
                 if shift is not None:  # eval: the folded shift joins the per-centre term (one pass over h, not two)
                     per_centre = per_centre + shift[:, None]
-                h.view(B, h.shape[1], *spatial).add_(per_centre[:, :, None])  # in place: matmul saves no output
+                h.view(B, h.shape[1], *spatial).add_(per_centre[:, :, None])  # in place: mm saves no output
                 h = self._norm_relu(i, h, None) if shift is None else h.relu_()
             else:
                 h = self._norm_relu(i, channel_matmul(w, h), shift)  # [B, D, N]
@@ -123,7 +123,7 @@ def channel_matmul(w: Tensor, x: Tensor) -> Tensor:
     """`w` `[D, C]` applied to every position of `x` `[B, C, N]` -> `[B, D, N]`.
 
     `torch.matmul` of a matrix and a batch transposes both and copies x into rows first, and its backward
-    reduces the broadcast matrix slowly: profiled in training, a quarter of the step's copies, and 2-5× the time
+    reduces the broadcast matrix slowly: profiled in training, a fifth of the step's copies, and 2-5× the time
     of `mm` (B = 1, the eval and flattened layouts) or `bmm` on the expanded matrix (benchmarks in README).
     """
     if x.shape[0] == 1:
@@ -157,7 +157,7 @@ class _MaxOfReLU(torch.autograd.Function):
     """`amax` over one axis, with a backward of one pass: the gradient goes to every slot equal to the max.
 
     `amax`'s own backward also counts the tied slots and splits the gradient between them, in five passes over the
-    slots and a copy (profiled: with the copy that followed it, about 8 % of a small preset training step). Here
+    slots and a copy (profiled: with the copy that followed it, about 5 % of a small preset training step). Here
     the ties are zeros from the ReLU (empty slots, inactive channels), whose gradient the ReLU stops either way;
     equal positive values at two slots of one centre would need two identical neighbours.
     """
