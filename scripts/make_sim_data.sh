@@ -4,10 +4,10 @@
 # Training: 00-06 replay the first 150 frames of the real KITTI trajectories 00-06 (../shared/data), 08-10 drive
 # the bicycle model, 11-14 replay later stretches of 00, 02 and 05, 15-18 drive the bicycle model, 26-33 mix both;
 # validation: 07 (seed 1, the trainer's selector of runs 1-4), 19 and 25 (seeds 2001-2002, added after run 3 to
-# choose between runs; `--val 07,19,25`) and 39-42 (seeds 2003-2006, added for run 16). Test: 21-24, seeds
-# 3001-3004, used by no training run and no choice.
-# About 1 CPU-second a frame: ~75 min for the 3900 training and 450 validation frames
-# and ~15 min for the 800 test frames on 2 cores.
+# choose between runs; `--val 07,19,25`) and 39-42 (seeds 2003-2006, added for run 16); 43-48 training (run 17).
+# Test: 21-24, seeds 3001-3004, used by no training run and no choice.
+# 5550 training, 1050 validation and 800 test frames: about 45 minutes for all on the 2-core AMD host of 2026-12-17
+# (2 workers; tunnels and highways render at 3-4 frames/s, towns at 2-3).
 set -euo pipefail
 TRAIN=${1:-data/sim}
 TEST=${2:-data/simtest}
@@ -57,6 +57,22 @@ for spec in 39:urban:2003 40:suburban:2004 41:tunnel:2005 42:mixed:2006; do
   IFS=: read -r seq preset seed <<< "$spec"
   drive "$TRAIN" "$seq" "$preset" "$seed"
 done
+# Run 17 (2026-12-17: in tunnels the network recalled one speed, and every tunnel drive above keeps one cruise speed):
+# 43-46 drive the same straight tunnel at speeds that change every 2-4 s (scripts/straight_trajectory.py, seeds
+# 1-4; the simulator lays tunnels only under straight replayed paths), 47-48 replay KITTI 01's highway further in.
+PYTHON=${PYTHON:-.venv/bin/python}
+for s in 1 2 3 4; do
+  seq=$((42 + s))
+  if [ ! -f "$TRAIN/poses/$seq.txt" ]; then
+    path=$(mktemp)
+    "$PYTHON" scripts/straight_trajectory.py "$path" --frames 150 --seed "$s"
+    "$DVLO" simulate --out "$TRAIN" --sequences "$seq" --frames 150 --seed 1 --preset tunnel --trajectory "$path" \
+      --workers 2
+    rm -f "$path"
+  fi
+done
+replay "$TRAIN" 47 01 750 highway 1
+replay "$TRAIN" 48 00 4300 highway 1
 for spec in 21:3001:urban 22:3002:suburban 23:3003:highway 24:3004:tunnel; do
   IFS=: read -r seq seed preset <<< "$spec"
   [ -f "$TEST/poses/$seq.txt" ] || "$DVLO" simulate --out "$TEST" --sequences "$seq" --frames 200 --seed "$seed" \

@@ -349,6 +349,32 @@ def test_replay_kitti_trajectory(tmp_path, run_cli, shared_data):
     assert len(KittiOdometrySequence(tmp_path, "00")) == 2
 
 
+def test_straight_trajectory_replays_as_a_tunnel_with_varying_speed(tmp_path):
+    """scripts/straight_trajectory.py (run 17's tunnel drives): a straight path, so the replay keeps its tunnel,
+    with a speed that changes within its bounds and acceleration limit."""
+    import subprocess
+    import sys
+
+    from conftest import REPO
+
+    from dvlo.sim.config import TUNNEL
+    from dvlo.sim.trajectory import replay_trajectory
+    from dvlo.trajectory import read_kitti_poses
+
+    out = tmp_path / "straight.txt"
+    subprocess.run([sys.executable, str(REPO / "scripts/straight_trajectory.py"), str(out), "--seed", "2"],
+                   check=True)
+    poses = read_kitti_poses(out)
+    step = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    assert len(poses) == 150 and step.min() >= 0.3 - 1e-9 and step.max() <= 2.0 + 1e-9
+    assert np.abs(np.diff(step)).max() <= 0.03 + 2e-4  # 3 m/s² at 10 Hz; the file holds 7 digits (0.1 mm here)
+    assert step.max() - step.min() > 0.5  # the speed really varies
+    cfg = SimConfig.for_preset("tunnel", seed=1, frames=150)
+    traj = replay_trajectory(cfg, out, np.random.SeedSequence(1))
+    kinds = traj.road.kind[np.searchsorted(traj.road.s, traj.ego_s)]
+    assert (kinds == TUNNEL).all()
+
+
 def test_bad_trajectory_line_is_a_clean_error(tmp_path, run_cli, shared_data):
     lines = (ODOM_POSES / "00.txt").read_text().splitlines()[:5]
     lines[2] = "1 2 3 not-a-number"
