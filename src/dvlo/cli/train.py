@@ -64,6 +64,9 @@ def train_cmd(
                                 "(paper: 1). Points and images move together."),
     reverse_prob: float = typer.Option(0.0, "--reverse-prob", min=0.0, max=1.0,
                                        help="Fraction of pairs swapped in time (paper: 0)."),
+    match_weight: float = typer.Option(0.0, "--match-weight", min=0.0,
+                                       help="Weight of the auxiliary feature correspondence loss (not the paper's: "
+                                       "0; dvlo.train.match_loss)."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
 ) -> None:
     """Train on pairs (i, i-1) with the paper's loss, augmentation and optimiser; checkpoint every epoch."""
@@ -71,7 +74,7 @@ def train_cmd(
 
     from dvlo.data.pairs import AugmentConfig, PairingConfig
     from dvlo.errors import DvloInputError
-    from dvlo.train.config import OptimConfig, TrainConfig
+    from dvlo.train.config import MatchLossConfig, OptimConfig, TrainConfig
     from dvlo.train.trainer import Trainer
 
     if resume:
@@ -89,7 +92,7 @@ def train_cmd(
             checkpoint_every_steps=checkpoint_every, log_every_steps=log_every,
             augment=AugmentConfig(enabled=not no_augment, probability=augment_prob),
             pairing=PairingConfig(max_gap=max_gap, reverse_probability=reverse_prob),
-            optim=OptimConfig(lr=lr, lr_step_epochs=lr_step_epochs),
+            optim=OptimConfig(lr=lr, lr_step_epochs=lr_step_epochs), match=MatchLossConfig(weight=match_weight),
         )
     if resume:  # a resumed run may get a new time or step budget, and its data may have moved
         cfg = cfg.model_copy(update={"max_steps": max_steps, "max_minutes": max_minutes,

@@ -164,13 +164,26 @@ class DVLO(nn.Module):
             trans.insert(0, t)
         return PoseOutput(quats, trans)
 
-    def forward(self, source: FrameBatch, target: FrameBatch) -> PoseOutput:
-        """source = frame i (f1), target = frame i−1 (f2); the two encoders share their weights."""
-        return self.estimate(self.encode(source), self.encode(target))
+    def forward(
+        self, source: FrameBatch, target: FrameBatch, return_levels: bool = False
+    ) -> PoseOutput | tuple[PoseOutput, list[PointLevel], list[PointLevel]]:
+        """source = frame i (f1), target = frame i−1 (f2); the two encoders share their weights.
+
+        `return_levels` also returns both encodings (for a loss on the features, `dvlo.train.match_loss`); through
+        `forward`, so that DistributedDataParallel sees every use of the weights.
+        """
+        f1, f2 = self.encode(source), self.encode(target)
+        out = self.estimate(f1, f2)
+        return (out, f1, f2) if return_levels else out
 
     def compute_loss(self, out: PoseOutput, T_gt: Tensor) -> tuple[Tensor, dict[str, float]]:
         """Multi-level loss (§7) against T_gt `[B, 4, 4]` (frame i -> i−1, LiDAR frame)."""
         return self.loss(out.quats, out.trans, T_gt)
+
+    @property
+    def level_grids(self) -> list[CylindricalGrid]:
+        """The cylindrical grid of each level l0..l3 (what warping re-projects onto)."""
+        return [self.config.grid.scaled(*hw) for hw in self.config.level_hw]
 
     def param_groups(self, weight_decay: float) -> list[dict]:
         """Adam parameter groups: k_x, k_q out of weight decay unless `decay_loss_weights` (§7)."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Callable
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from dvlo.errors import DvloInputError
 
@@ -22,6 +22,18 @@ class OptimConfig(BaseModel):
     lr_step_epochs: int = 13  # ... every this many epochs (the code's schedule; the paper's text says 200k steps)
     lr_min: float = 1e-5  # floor
     grad_clip: float | None = None  # max gradient norm; None = no clipping, as the paper
+
+
+class MatchLossConfig(BaseModel):
+    """The auxiliary correspondence loss (`dvlo train --match-weight`); weight 0 trains with the paper's loss only."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    weight: float = 0.0  # added to the paper's loss as weight × (mean over levels of the cross entropy)
+    levels: tuple[int, ...] = (0, 1, 2)  # the levels whose cost volumes match features
+    window: tuple[int, int] = (3, 9)  # candidates: rows × columns of f2's level grid around T_gt·p
+    temperature: float = 0.1  # τ of the softmax over cosine similarities
+    max_dist: float = 1.0  # m: a point whose nearest candidate is farther from T_gt·p has no target
 
 
 class TrainConfig(BaseModel):
@@ -44,6 +56,7 @@ class TrainConfig(BaseModel):
     augment: AugmentConfig = AugmentConfig()
     pairing: PairingConfig = PairingConfig()  # the paper's consecutive pairs; wider gaps and reversal are options
     optim: OptimConfig = OptimConfig()
+    match: MatchLossConfig = MatchLossConfig()  # auxiliary correspondence loss; weight 0 (the paper) by default
     max_steps: int | None = None  # stop after this many optimiser steps in total (CPU budgets)
     max_minutes: float | None = None  # stop cleanly, with a checkpoint, after this much wall time
     checkpoint_every_steps: int | None = None  # also save mid-epoch, so a killed run resumes near where it was

@@ -30,6 +30,7 @@ from dvlo.model.inputs import FrameBatch, batch_frames
 from dvlo.train.config import TrainConfig, resolve_config
 from dvlo.train.distributed import DistInfo, barrier, device_for, init_distributed, shutdown
 from dvlo.train.logger import RunLogger
+from dvlo.train.match_loss import match_loss
 from dvlo.train.loop import EpochLoop
 from dvlo.train.sampler import EpochSampler
 from dvlo.train.state import load_state, rng_state, save_state, set_rng_state
@@ -124,7 +125,8 @@ class Trainer(EpochLoop):
         self.epoch, self.step_in_epoch, self.global_step = 0, 0, 0
         # Model selection score on the validation sequences: mean t_rel, or ATE where they are all under 100 m.
         self.best_score, self.best_metric = math.inf, None
-        self.logger = RunLogger(self.run_dir, fields=LOG_FIELDS, enabled=self.dist.is_main)
+        fields = LOG_FIELDS + (["match"] if cfg.match.weight > 0 else [])  # runs without it keep their CSV columns
+        self.logger = RunLogger(self.run_dir, fields=fields, enabled=self.dist.is_main)
         if resume:
             self._load(self.run_dir / "state.pt")
             self.logger.resume_at(self.global_step)
@@ -174,8 +176,15 @@ class Trainer(EpochLoop):
     # ---- one step --------------------------------------------------------------------------------------------
     def train_step(self, batch: PairBatch) -> dict[str, float]:
         batch = batch.to(self.device)
-        out = self.ddp(batch.source, batch.target)
+        match = self.cfg.match.weight > 0
+        out = self.ddp(batch.source, batch.target, return_levels=match)
+        if match:
+            out, f1, f2 = out
         loss, parts = self.model.compute_loss(out, batch.T_gt)
+        if match:  # the auxiliary correspondence loss (not the paper's; `dvlo.train.match_loss`)
+            m = match_loss(f1, f2, batch.T_gt, self.model.level_grids, self.cfg.match)
+            loss = loss + self.cfg.match.weight * m
+            parts["match"] = m.item()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.cfg.optim.grad_clip is not None:
