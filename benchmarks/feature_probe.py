@@ -95,7 +95,8 @@ def probe(model, seq, every: int, black_images: bool) -> dict[str, np.ndarray]:
             (x1, f1), (x2, f2) = level(e1), level(e2)
             k, col1 = points(x1, im1)
             _, col2 = points(x2, im2)
-            add(f"camera colour, l{lv} points", best_shift(x1[k], x2, lambda j, d: -np.abs(col1[k] - col2[j]).sum(1).mean()))
+            add(f"camera colour, l{lv} points",
+                best_shift(x1[k], x2, lambda j, d: -np.abs(col1[k] - col2[j]).sum(1).mean()))
             add(f"features F_G, l{lv}", best_shift(x1[k], x2, lambda j, d: (f1[k] * f2[j]).sum(1).mean()))
     return {name: np.asarray(rows) for name, rows in out.items()}
 

@@ -20,8 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from dvlo.geometry import CylindricalGrid
-from dvlo.geometry.projection import cylindrical_pixels
+from dvlo.geometry import CylindricalGrid, cylindrical_pixels, transform_points
 from dvlo.model.set_conv import PointLevel
 from dvlo.train.config import MatchLossConfig
 
@@ -36,7 +35,7 @@ def level_match_loss(f1: PointLevel, f2: PointLevel, T_gt: Tensor, grid: Cylindr
     S = kh * kw
     with torch.no_grad():  # the targets and candidates are geometry: no gradient
         p = f1.xyz.reshape(B, 3, L).transpose(1, 2)  # [B, L, 3]
-        moved = p @ T_gt[:, :3, :3].transpose(1, 2) + T_gt[:, None, :3, 3]  # [B, L, 3] in f2's frame
+        moved = transform_points(T_gt, p)  # [B, L, 3] in f2's frame
         v, u = cylindrical_pixels(moved, grid)  # [B, L] each
         dv = torch.arange(kh, device=v.device) - kh // 2
         du = torch.arange(kw, device=v.device) - kw // 2

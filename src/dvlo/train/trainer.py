@@ -30,8 +30,8 @@ from dvlo.model.inputs import FrameBatch, batch_frames
 from dvlo.train.config import TrainConfig, resolve_config
 from dvlo.train.distributed import DistInfo, barrier, device_for, init_distributed, shutdown
 from dvlo.train.logger import RunLogger
-from dvlo.train.match_loss import match_loss
 from dvlo.train.loop import EpochLoop
+from dvlo.train.match_loss import match_loss
 from dvlo.train.sampler import EpochSampler
 from dvlo.train.state import load_state, rng_state, save_state, set_rng_state
 
