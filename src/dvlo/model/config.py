@@ -117,6 +117,12 @@ class DVLOConfig(BaseModel):
         return tuple(out)
 
     @property
+    def level_grids(self) -> tuple[CylindricalGrid, ...]:
+        """The cylindrical grid of each level l0..l3: the full grid's field of view at the level's size (what
+        warping re-projects onto)."""
+        return tuple(self.grid.scaled(*hw) for hw in self.level_hw)
+
+    @property
     def level_strides(self) -> tuple[Pair, ...]:
         """Cumulative stride of each level relative to the full grid (a level pixel is grid pixel (h·S_h, w·S_w))."""
         sh, sw, out = 1, 1, []

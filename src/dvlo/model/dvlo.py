@@ -55,7 +55,7 @@ class RefineLevel(nn.Module):
     def __init__(self, cfg: DVLOConfig, level: int, point_ch: int, emb: int):
         super().__init__()
         seed = cfg.neighbor_seed + 100 * (level + 1)
-        self.grid: CylindricalGrid = cfg.grid.scaled(*cfg.level_hw[level])
+        self.grid: CylindricalGrid = cfg.level_grids[level]
         self.cost_volume = AttentiveCostVolume(
             point_ch, point_ch, cfg.cv_refine_windows[level], cfg.cv_refine_k, cfg.cv_mlp, cfg.cv_attn_mlp,
             cfg.cv_stage2_window, cfg.cv_stage2_k, cfg.cv_stage2_radius[level], seed,
@@ -179,11 +179,6 @@ class DVLO(nn.Module):
     def compute_loss(self, out: PoseOutput, T_gt: Tensor) -> tuple[Tensor, dict[str, float]]:
         """Multi-level loss (§7) against T_gt `[B, 4, 4]` (frame i -> i−1, LiDAR frame)."""
         return self.loss(out.quats, out.trans, T_gt)
-
-    @property
-    def level_grids(self) -> list[CylindricalGrid]:
-        """The cylindrical grid of each level l0..l3 (what warping re-projects onto)."""
-        return [self.config.grid.scaled(*hw) for hw in self.config.level_hw]
 
     def param_groups(self, weight_decay: float) -> list[dict]:
         """Adam parameter groups: k_x, k_q out of weight decay unless `decay_loss_weights` (§7)."""

@@ -182,7 +182,7 @@ class Trainer(EpochLoop):
             out, f1, f2 = out
         loss, parts = self.model.compute_loss(out, batch.T_gt)
         if match:  # the auxiliary correspondence loss (not the paper's; `dvlo.train.match_loss`)
-            m = match_loss(f1, f2, batch.T_gt, self.model.level_grids, self.cfg.match)
+            m = match_loss(f1, f2, batch.T_gt, self.model_cfg.level_grids, self.cfg.match)
             loss = loss + self.cfg.match.weight * m
             parts["match"] = m.item()
         self.optimizer.zero_grad(set_to_none=True)
