@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/odometry.py --data /work/data/simtest --sequences 21,22,23,24 \
         [--checkpoint src/dvlo/assets/dvlo.pt] [--raw] [--out out/bench-odometry]
 
-For every sequence it streams all frames through `Odometry.step` and through KISS-ICP, evaluates both with the
+For every sequence it streams all frames through `Odometry.step` (the network alone, and refined by direct
+alignment, `dvlo.direct_alignment`) and through KISS-ICP, evaluates each with the
 KITTI devkit metric (t_rel, r_rel; "-" where a path is shorter than 100 m), ATE (SE(3)-aligned) and the median
 ms per frame, and prints one markdown table with the machine and thread count. `--raw` adds the five real
 frames of ../shared/data/kitti-raw-mini after convert-raw (too short for t_rel: ATE and RPE only).
@@ -27,7 +28,7 @@ def main() -> None:
     from dvlo.checkpoint import shipped_checkpoint
     from dvlo.data.kitti import KittiOdometrySequence
     from dvlo.metrics.report import evaluate_trajectories
-    from dvlo.pipeline import make_odometry, run_sequence, write_run
+    from dvlo.pipeline import COMPARED, make_odometry, run_sequence, write_run
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path)
@@ -54,13 +55,13 @@ def main() -> None:
 
     rows = []
     for seq in seqs:
-        for method in ("dvlo", "kiss-icp"):
-            odo = make_odometry(method, seq.calib, checkpoint, args.device)
-            run = run_sequence(seq, odo, method, args.device)
-            write_run(run, args.out / method)
-            m = evaluate_trajectories({seq.name: (seq.poses, run.poses_cam0)}, args.out / method / seq.name,
-                                      label=method)["sequences"][seq.name]
-            rows.append((seq.name, method, len(seq), m, run.timing()))
+        for name, method, align in COMPARED:
+            odo = make_odometry(method, seq.calib, checkpoint, args.device, align=align)
+            run = run_sequence(seq, odo, name, args.device)
+            write_run(run, args.out / name)
+            m = evaluate_trajectories({seq.name: (seq.poses, run.poses_cam0)}, args.out / name / seq.name,
+                                      label=name)["sequences"][seq.name]
+            rows.append((seq.name, name, len(seq), m, run.timing()))
 
     def cell(v, fmt):
         return "-" if v is None else format(v, fmt)

@@ -104,13 +104,14 @@ def test_inspect_prints_a_summary(sequence_root, run_cli):
 
 
 def test_odometry_cli_writes_one_pose_per_frame_and_evaluates(sequence_root, run_cli, tmp_path, one_thread):
-    """`dvlo odometry` with the shipped checkpoint, and with the early exit at l1 (a speed option)."""
+    """`dvlo odometry` with the shipped checkpoint, with the early exit at l1 (a speed option), and with the direct
+    alignment (`--align`)."""
     import json
 
     trajectories = []
-    for level in (0, 1):
-        out = tmp_path / f"l{level}"
-        r = run_cli("odometry", "--data", sequence_root, "--sequence", "00", "--out", out, "--finest-level", level)
+    for name, options in (("l0", ["--finest-level", "0"]), ("l1", ["--finest-level", "1"]), ("align", ["--align"])):
+        out = tmp_path / name
+        r = run_cli("odometry", "--data", sequence_root, "--sequence", "00", "--out", out, *options)
         assert r.code == 0, r.err
         poses = read_kitti_poses(out / "00.txt")
         assert poses.shape == (5, 4, 4) and np.allclose(poses[0], np.eye(4))
@@ -119,6 +120,7 @@ def test_odometry_cli_writes_one_pose_per_frame_and_evaluates(sequence_root, run
         assert (out / "metrics.json").is_file() and (out / "00.png").is_file()  # GT exists: evaluated
         trajectories.append(poses)
     assert not np.allclose(trajectories[0], trajectories[1])  # the l1 exit really skips the l0 refinement
+    assert not np.allclose(trajectories[0], trajectories[2])  # the alignment really refines the poses
     r = run_cli("odometry", "--data", sequence_root, "--sequence", "00", "--out", tmp_path / "x", "--finest-level", 4)
     assert r.code == 2 and "--finest-level" in r.err
 

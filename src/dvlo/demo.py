@@ -1,7 +1,8 @@
 """`dvlo demo`: the main job end to end on the embedded default data.
 
-Named steps: simulate a held-out sequence (cached), run the shipped DVLO checkpoint and KISS-ICP over it, evaluate
-both against the ground truth, draw both trajectories in one figure, print the table and where the files are.
+Named steps: simulate a held-out sequence (cached), run the shipped DVLO checkpoint (alone, and refined by direct
+alignment) and KISS-ICP over it, evaluate each against the ground truth, draw the trajectories in one figure, print
+the table and where the files are.
 """
 
 from __future__ import annotations
@@ -47,21 +48,21 @@ def run_demo(out: Path, checkpoint: Path | None, device: str = "cpu", spec: Demo
              workers: int = 2) -> dict:
     from dvlo.checkpoint import shipped_checkpoint
     from dvlo.metrics.report import evaluate_trajectories
-    from dvlo.pipeline import make_odometry, run_sequence, write_run
+    from dvlo.pipeline import COMPARED, LABELS, make_odometry, run_sequence, write_run
     from dvlo.viz.trajectory_plots import plot_trajectories
 
     checkpoint = checkpoint or shipped_checkpoint()
     seq = demo_sequence(out / "data", spec, workers)  # load (simulated once, then cached)
     estimates, timings = {}, {}
-    for method in ("dvlo", "kiss-icp"):  # run, write poses
-        odo = make_odometry(method, seq.calib, checkpoint, device)
-        run = run_sequence(seq, odo, method, device)
-        write_run(run, out / method)
-        estimates[method], timings[method] = run.poses_cam0, run.timing()
+    for name, method, align in COMPARED:  # run, write poses
+        odo = make_odometry(method, seq.calib, checkpoint, device, align=align)
+        run = run_sequence(seq, odo, name, device)
+        write_run(run, out / name)
+        estimates[name], timings[name] = run.poses_cam0, run.timing()
     metrics = {m: evaluate_trajectories({seq.name: (seq.poses, est)}, out / m, label=m)  # evaluate
                for m, est in estimates.items()}
     figure = out / "demo.png"  # write results
-    plot_trajectories(figure, seq.poses, {"DVLO": estimates["dvlo"], "KISS-ICP": estimates["kiss-icp"]},
+    plot_trajectories(figure, seq.poses, {LABELS[m]: est for m, est in estimates.items()},
                       title=f"Simulated sequence {seq.name} ({spec.preset}, seed {spec.seed}, {len(seq)} frames)")
     summary = {
         "sequence": seq.name,

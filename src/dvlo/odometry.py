@@ -27,6 +27,7 @@ from dvlo.model.config import DVLOConfig
 from dvlo.model.dvlo import DVLO, check_finest_level
 from dvlo.model.inputs import batch_frames
 from dvlo.model.set_conv import PointLevel
+from dvlo.direct_alignment import AlignFrame, AlignmentConfig, DirectAligner
 
 
 def lidar_to_cam0_poses(poses_lidar: np.ndarray, calib: Calib) -> np.ndarray:
@@ -40,14 +41,18 @@ def lidar_to_cam0_poses(poses_lidar: np.ndarray, calib: Calib) -> np.ndarray:
 class Odometry:
     """Frame-by-frame DVLO. Holds the previous frame's encoding and the chained poses."""
 
-    def __init__(self, model: DVLO, calib: Calib, device: torch.device | str = "cpu", finest_level: int = 0):
+    def __init__(self, model: DVLO, calib: Calib, device: torch.device | str = "cpu", finest_level: int = 0,
+                 alignment: AlignmentConfig | None = None):
         check_finest_level(finest_level)  # at construction, not at the second step
         self.device = torch.device(device)
         self.finest_level = finest_level  # > 0: stop the refinement early, for speed (see `DVLO.estimate`)
         self.model = model.to(self.device).eval()
         self.calib = calib
         self.config: DVLOConfig = model.config
+        # Not the paper's: direct image + LiDAR alignment of the network's pose (`dvlo.direct_alignment`); None = off
+        self.aligner = None if alignment is None else DirectAligner(calib, alignment)
         self._prev: list[PointLevel] | None = None
+        self._prev_align: AlignFrame | None = None
         self._poses: list[np.ndarray] = []
 
     @classmethod
@@ -58,20 +63,23 @@ class Odometry:
         device: torch.device | str = "cpu",
         config: DVLOConfig | None = None,
         finest_level: int = 0,
+        alignment: AlignmentConfig | None = None,
     ) -> "Odometry":
         """Load a trained model (`path`), or build a freshly initialised one (`path=None`, paper config unless
         `config` is given). With both, the checkpoint must have been trained with `config`. `finest_level` 1 skips
-        the l0 refinement (faster, see `DVLO.estimate`); 0 is the paper's network."""
+        the l0 refinement (faster, see `DVLO.estimate`); 0 is the paper's network. `alignment` refines each
+        pose by direct image + LiDAR alignment (`dvlo.direct_alignment`, not the paper's); None (the default) leaves
+        it off."""
         calib = calib if isinstance(calib, Calib) else read_calib(calib)
         if path is None:
             model = DVLO(config if config is not None else DVLOConfig.paper())
         else:
             model, _ = load_checkpoint(path, expected_config=config, device=device)
-        return cls(model, calib, device, finest_level)
+        return cls(model, calib, device, finest_level, alignment)
 
     def reset(self) -> None:
         """Start a new trajectory: the next step returns the identity again."""
-        self._prev, self._poses = None, []
+        self._prev, self._prev_align, self._poses = None, None, []
 
     def step(self, scan: np.ndarray, image: np.ndarray | None = None) -> np.ndarray:
         """One frame -> its 4×4 float64 pose in the first frame (identity on the first call)."""
@@ -81,12 +89,14 @@ class Odometry:
             batch = batch_frames([scan], None if image is None else [image], self.calib, self.config,
                                  device=self.device)
             feat = self.model.encode(batch)
-            if self._prev is None:
-                pose = np.eye(4)
-            else:
-                T = self.model.estimate(feat, self._prev, self.finest_level).matrix[0]  # frame i -> frame i−1
-                pose = self._poses[-1] @ T.double().cpu().numpy()
-        self._prev = feat
+            T = None  # frame i -> frame i−1
+            if self._prev is not None:
+                T = self.model.estimate(feat, self._prev, self.finest_level).matrix[0].double().cpu().numpy()
+        align = None if self.aligner is None else self.aligner.frame(scan, image)
+        if T is not None and align is not None:
+            T = self.aligner.refine(T, align, self._prev_align)
+        pose = np.eye(4) if T is None else self._poses[-1] @ T
+        self._prev, self._prev_align = feat, align
         self._poses.append(pose)
         return pose.copy()
 

@@ -47,17 +47,26 @@ class OdometryRun:
         }
 
 
+# What the demo and benchmarks/odometry.py compare, as (output name, method, direct alignment): the paper's
+# network, the same network refined by `dvlo.direct_alignment` (not the paper's), and the LiDAR baseline.
+COMPARED = (("dvlo", "dvlo", False), ("dvlo-align", "dvlo", True), ("kiss-icp", "kiss-icp", False))
+LABELS = {"dvlo": "DVLO", "dvlo-align": "DVLO + direct alignment", "kiss-icp": "KISS-ICP"}
+
+
 def make_odometry(method: str, calib: Calib, checkpoint: str | Path | None = None, device: str = "cpu",
-                  finest_level: int = 0):
-    """A streaming odometry with `.step(scan, image) -> 4x4 LiDAR pose in frame 0` (`finest_level`: DVLO only)."""
+                  finest_level: int = 0, align: bool = False):
+    """A streaming odometry with `.step(scan, image) -> 4x4 LiDAR pose in frame 0` (`finest_level` and
+    `align`, the direct image + LiDAR alignment of `dvlo.direct_alignment` with its default settings: DVLO only)."""
     if method == "kiss-icp":
         from dvlo.baselines.kiss_icp import KissIcpOdometry
 
         return KissIcpOdometry()
     if method == "dvlo":
         from dvlo.odometry import Odometry
+        from dvlo.direct_alignment import AlignmentConfig
 
-        return Odometry.from_checkpoint(checkpoint, calib=calib, device=device, finest_level=finest_level)
+        return Odometry.from_checkpoint(checkpoint, calib=calib, device=device, finest_level=finest_level,
+                                        alignment=AlignmentConfig() if align else None)
     raise ValueError(f"unknown method {method!r}")
 
 

@@ -32,6 +32,11 @@ def odometry_cmd(
         help="DVLO: stop the pose refinement at this level (0: the paper's; 1 skips the l0 refinement: a third of "
         "the CPU time, and less accurate where the checkpoint's l0 refinement refines).",
     ),
+    align: bool = typer.Option(
+        False, "--align",
+        help="DVLO: refine each pose by direct alignment of the camera images and LiDAR scans (dvlo.direct_alignment; "
+        "not the paper's network; README, 'Direct alignment').",
+    ),
 ) -> None:
     """Stream a sequence through the odometry, write DIR/XX.txt and DIR/timing.json, evaluate against GT."""
     from dvlo.data.kitti import KittiOdometrySequence
@@ -47,7 +52,7 @@ def odometry_cmd(
         from dvlo.checkpoint import shipped_checkpoint
 
         checkpoint = shipped_checkpoint()
-    odo = make_odometry(method, seq.calib, checkpoint, device, finest_level)
+    odo = make_odometry(method, seq.calib, checkpoint, device, finest_level, align)
     run = run_sequence(seq, odo, method, device, frames)  # run
     path = write_run(run, out)  # write poses
     timing = run.timing()

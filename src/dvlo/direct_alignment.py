@@ -1,0 +1,342 @@
+"""Direct alignment: refine the network's relative pose against the camera images and the LiDAR scans.
+
+Not in the paper; an inference-time option of `dvlo.Odometry` (`alignment=AlignmentConfig()`, `dvlo odometry
+--align`), off by default so that the default is the paper's network. README and MODEL_CARD give both numbers.
+
+Why: where the LiDAR sees no structure along the motion (a straight tunnel, an open highway) the motion is still in
+the images at every LiDAR point (`benchmarks/feature_probe.py`: camera colour at every point finds a tunnel's
+forward motion to 0.014 m), while the network's fused features, pooled onto sparse level points, do not carry it.
+
+The pose T (LiDAR points of frame i -> frame i−1) is refined by Gauss-Newton from the network's estimate over a
+left increment ξ = (ω, ν) in frame i−1's LiDAR frame and an affine brightness change (a, b) for the exposure, with
+Huber weights, coarse to fine on a grey image pyramid. The cost has two terms:
+
+- photometric: frame i's LiDAR points seen by the colour camera, r_k = I_{i−1}(π(T p_k)) − (a · I_i(π(p_k)) + b);
+- point-to-plane (`geometry_weight`): frame i's points all around the car against frame i−1's range image and its
+  normals (projective association), r_k = n · (T p_k − y_k). Its Gauss-Newton curvature along the motion is
+  spurious where surfaces run along it (re-association at every step), and would pin a tunnel's or a highway's
+  length to the network's estimate; `geometry_along_motion="measured"` scales it to the curvature the cost really
+  has there, so that the images decide that direction where the LiDAR cannot.
+
+The result is kept only if it lowers the photometric cost, moves less than the limits, and does not raise the
+LiDAR range residual by more than `geometry_tolerance`: a large moving vehicle near the camera can pull the image
+term onto itself (validation 07, images only: 0.4-1.2 m off where the network was within 0.1 m; the range
+residual rose by 0.07-0.15 m there, and moved by under 0.003 m on good alignments).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from dvlo.data.calib import Calib
+from dvlo.geometry.projection import CylindricalGrid, cylindrical_index, cylindrical_pixels
+from dvlo.geometry.se3 import axis_angle_to_matrix, rotation_angle
+
+
+@dataclass(frozen=True)
+class AlignmentConfig:
+    """Direct alignment settings. Defaults chosen on validation sequences (MODEL_CARD, "Direct alignment")."""
+
+    levels: int = 5  # grey pyramid levels, each half the size of the one below (4 misses 0.8 m errors, measured)
+    finest_level: int = 1  # the finest level iterated (0 = full resolution)
+    iterations: int = 8  # at most, Gauss-Newton steps per level
+    converged: float = 1e-3  # a level stops once a step moves the translation less than this (m; 1e-4: the
+    # same t_rel on validation 07, 25, 40, a quarter slower)
+    max_points: int = 4000  # frame-i LiDAR points used (a fixed random subset of those the camera sees)
+    min_depth: float = 1.0  # m in front of the camera
+    huber: float = 0.04  # Huber threshold on the photometric residual (grey level in [0, 1])
+    damping: float = 1e-4  # Levenberg-Marquardt damping, relative to the diagonal
+    max_translation: float = 3.0  # m: a refinement moving the translation further than this is refused
+    max_rotation_deg: float = 3.0  # ... and the rotation further than this
+    geometry_weight: float = 10.0  # weight of the LiDAR point-to-plane term beside the images; 0: images only
+    geometry_huber: float = 0.1  # m, Huber threshold of the point-to-plane residual
+    max_pair_distance: float = 1.0  # m: farther point pairs of the point-to-plane term are not pairs
+    normal_step: tuple[int, int] = (1, 1)  # (rows, columns) to the neighbours that give a range pixel's normal
+    geometry_along_motion: Literal["full", "measured", "none"] = "measured"  # how much the point-to-plane term
+    # may move the translation along the motion: "full" (plain Gauss-Newton), "none" (left to the images), or
+    # "measured": its Gauss-Newton curvature along the motion scaled down to the cost's measured curvature there
+    curvature_step: float = 0.3  # m: the step of that measurement (second difference of the cost)
+    geometry_tolerance: float | None = 0.01  # m: how much the LiDAR range residual may rise; None: no check
+    geometry_truncation: float = 0.5  # m: range residuals are truncated here (and empty pixels count this)
+    geometry_points: int = 8000  # frame-i points of the LiDAR terms (a fixed random subset of the whole scan)
+    seed: int = 0  # of the point subsets (deterministic)
+
+
+@dataclass(frozen=True)
+class AlignFrame:
+    """What the alignment keeps of one frame: its scan, its grey pyramid, and its range image with normals."""
+
+    scan: Tensor  # [N, 3] LiDAR points
+    pyramid: list[Tensor] | None  # per level [3, H_l, W_l] (or [1, H_l, W_l] below the finest level); None: no image
+    grid_xyz: Tensor  # [H·W, 3] the point of each range-image pixel (row-major), NaN where empty
+    normals: Tensor  # [H·W, 3] unit normals, 0 where the neighbours do not give one (such pairs then weigh 0)
+    ranges: Tensor  # [H·W] the range of each pixel's point, NaN where empty
+
+
+def grey_pyramid(image: np.ndarray, levels: int, first: int = 0) -> list[Tensor]:
+    """H×W×3 uint8 -> `levels` maps `[3, H_l, W_l]` (grey in [0, 1], ∂I/∂u, ∂I/∂v), level 0 the full image, 2×2
+    means above; levels below `first` (not iterated) hold the grey image only, `[1, H_l, W_l]`. Computed once per
+    frame: a frame's pyramid is the template of one step and the target of the next."""
+    rgb = torch.from_numpy(np.array(image, dtype=np.float32, copy=True))  # [H, W, 3]
+    grey = (rgb[..., 0] * 0.299 + rgb[..., 1] * 0.587 + rgb[..., 2] * 0.114) / 255.0  # [H, W]
+    greys = [grey]
+    for _ in range(levels - 1):
+        g = greys[-1]
+        h, w = g.shape[0] // 2 * 2, g.shape[1] // 2 * 2
+        greys.append(F.avg_pool2d(g[None, None, :h, :w], 2)[0, 0])
+    return [_with_gradients(g) if l >= first else g[None] for l, g in enumerate(greys)]
+
+
+def grid_normals(xyz: Tensor, step: tuple[int, int] = (1, 1)) -> Tensor:
+    """Normals of a range image `[H, W, 3]` (NaN where empty) from its neighbours `step` = (rows, columns) away:
+    the cross product of the azimuth difference (columns wrap) and the beam difference (rows do not). NaN at the top
+    and bottom and across depth jumps, where a neighbour lies farther than 0.1·range + 0.5 m from the pixel's point.
+    Why the step: with 2 cm of range noise, neighbours 0.2° apart give normals tilted by several degrees, and those
+    tilts pin the pose along directions the scene does not constrain (a tunnel's or a highway's length)."""
+    sh, sw = step
+    left, right = xyz.roll(sw, dims=1), xyz.roll(-sw, dims=1)
+    nan_rows = torch.full_like(xyz[:sh], float("nan"))
+    up, down = torch.cat((nan_rows, xyz[:-sh])), torch.cat((xyz[sh:], nan_rows))
+    limit = 0.1 * xyz.norm(dim=-1, keepdim=True) + 0.5
+    far = torch.zeros_like(limit, dtype=torch.bool)
+    for nb in (left, right, up, down):
+        far |= (nb - xyz).norm(dim=-1, keepdim=True) > limit
+    n = torch.linalg.cross(right - left, down - up, dim=-1)
+    n = n / n.norm(dim=-1, keepdim=True)
+    return torch.where(far | torch.isnan(n), torch.full_like(n, float("nan")), n)
+
+
+def _level_projection(P: np.ndarray, level: int) -> np.ndarray:
+    """P2 for pyramid level l: pixel k of level l covers pixels 2k, 2k+1 below, so u_l = (u + 0.5) / 2^l − 0.5."""
+    s = 0.5**level
+    S = np.array([[s, 0.0, 0.5 * s - 0.5], [0.0, s, 0.5 * s - 0.5], [0.0, 0.0, 1.0]])
+    return S @ P
+
+
+def _sample(maps: Tensor, uv: Tensor) -> Tensor:
+    """Bilinear samples of `maps` `[C, H, W]` at pixel coordinates `uv` `[N, 2]` -> `[N, C]` (border-clamped)."""
+    h, w = maps.shape[-2:]
+    grid = torch.stack((2 * uv[:, 0] / (w - 1) - 1, 2 * uv[:, 1] / (h - 1) - 1), -1)  # align_corners=True
+    return F.grid_sample(maps[None], grid[None, None], align_corners=True, padding_mode="border")[0, :, 0].T
+
+
+def _with_gradients(grey: Tensor) -> Tensor:
+    """[H, W] -> `[3, H, W]`: intensity, ∂I/∂u, ∂I/∂v (central differences)."""
+    g = F.pad(grey[None, None], (1, 1, 1, 1), mode="replicate")[0, 0]
+    du = 0.5 * (g[1:-1, 2:] - g[1:-1, :-2])
+    dv = 0.5 * (g[2:, 1:-1] - g[:-2, 1:-1])
+    return torch.stack((grey, du, dv))
+
+
+def _project(cam: Tensor, P: Tensor) -> tuple[Tensor, Tensor]:
+    """Camera-0 points `[N, 3]` -> pixels `[N, 2]` and the homogeneous depth `[N]` through P `[3, 4]`."""
+    h = cam @ P[:, :3].T + P[:, 3]
+    return h[:, :2] / h[:, 2:].clamp_min(1e-6), h[:, 2]
+
+
+def _inside(uv: Tensor, depth: Tensor, hw: tuple[int, int], min_depth: float, margin: float = 1.0) -> Tensor:
+    h, w = hw
+    return ((depth > min_depth) & (uv[:, 0] >= margin) & (uv[:, 0] <= w - 1 - margin)
+            & (uv[:, 1] >= margin) & (uv[:, 1] <= h - 1 - margin))
+
+
+def _subset(p: Tensor, n: int, seed: int) -> Tensor:
+    """At most n rows of p, a fixed random choice."""
+    if len(p) <= n:
+        return p
+    return p[torch.randperm(len(p), generator=torch.Generator().manual_seed(seed))[:n]]
+
+
+def _moved(T: Tensor, points: Tensor) -> Tensor:
+    """Points `[n, 3]` (float32) moved by the float64 pose T `[4, 4]`."""
+    T = T.float()
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def _huber_weights(r: Tensor, delta: float) -> Tensor:
+    """IRLS weights of the Huber loss: 1 inside ±delta, delta / |r| outside."""
+    return torch.where(r.abs() <= delta, torch.ones_like(r), delta / r.abs())
+
+
+class DirectAligner:
+    """Refines T(i) given frame i's and frame i−1's `AlignFrame`s (one colour camera, one calib)."""
+
+    def __init__(self, calib: Calib, config: AlignmentConfig | None = None):
+        self.config = config if config is not None else AlignmentConfig()
+        # Per-point work in float32 (profiled: float64 doubled the time); poses and normal equations in float64.
+        self.Tr = torch.as_tensor(calib.Tr, dtype=torch.float32)
+        self.P = [torch.as_tensor(_level_projection(calib.P2, l), dtype=torch.float32)
+                  for l in range(self.config.levels)]
+        self.grid = CylindricalGrid()  # the HDL-64E's 64×1800 range image, for the LiDAR terms
+
+    def frame(self, scan: np.ndarray, image: np.ndarray | None) -> AlignFrame:
+        """One frame's alignment inputs, computed once: it is frame i of one step and frame i−1 of the next."""
+        p = torch.as_tensor(np.asarray(scan)[:, :3], dtype=torch.float32)
+        pyramid = None if image is None else grey_pyramid(image, self.config.levels, self.config.finest_level)
+        index = cylindrical_index(p[None], torch.ones(1, len(p), dtype=torch.bool), self.grid)[0]  # [H, W]
+        xyz = torch.where((index >= 0)[..., None], p[index.clamp_min(0)], torch.full((*index.shape, 3), math.nan))
+        normals = grid_normals(xyz, self.config.normal_step).nan_to_num(0.0)
+        return AlignFrame(p, pyramid, xyz.view(-1, 3), normals.view(-1, 3), xyz.norm(dim=-1).view(-1))
+
+    def refine(self, T: np.ndarray, cur: AlignFrame, prev: AlignFrame) -> np.ndarray:
+        """T `[4, 4]` (frame i -> i−1, LiDAR) -> the refined T; the input T where the alignment is refused."""
+        cfg = self.config
+        if cur.pyramid is None or prev.pyramid is None:
+            return T
+        p = cur.scan  # [N, 3] LiDAR frame i
+        uv0, d0 = _project(p @ self.Tr[:3, :3].T + self.Tr[:3, 3], self.P[0])
+        p = p[_inside(uv0, d0, tuple(cur.pyramid[0].shape[-2:]), cfg.min_depth, margin=2.0)]
+        if len(p) < 50:  # nothing to align: a black image, or no point in front of the camera
+            return T
+        p = _subset(p, cfg.max_points, cfg.seed)  # [n, 3] the photometric points
+        cam_i = p @ self.Tr[:3, :3].T + self.Tr[:3, 3]
+        if float(_sample(cur.pyramid[0][:1], _project(cam_i, self.P[0])[0]).std()) < 1e-3:
+            return T  # a black or flat image: nothing for the images to see
+        q = _subset(cur.scan, cfg.geometry_points, cfg.seed + 1)  # [m, 3] the LiDAR points, all around
+
+        T0 = torch.as_tensor(T, dtype=torch.float64)  # poses stay float64; `_moved` applies them in float32
+        keep = self._along_motion(T0, q, prev) if cfg.geometry_weight > 0 else None  # [6, 6]
+        Tk, a, b = T0.clone(), 1.0, 0.0
+        for level in range(cfg.levels - 1, cfg.finest_level - 1, -1):  # coarse to fine
+            P = self.P[level]
+            template = _sample(cur.pyramid[level][:1], _project(cam_i, P)[0])[:, 0]  # [n] I_i at p_k
+            for _ in range(cfg.iterations):
+                H, g = self._photometric_system(Tk, a, b, p, template, prev.pyramid[level], P)
+                if cfg.geometry_weight > 0:
+                    Hg, gg = self._geometric_system(Tk, q, prev)
+                    H[:6, :6] += cfg.geometry_weight * (keep @ Hg @ keep)
+                    g[:6] += cfg.geometry_weight * (keep @ gg)
+                H = H + cfg.damping * torch.diag(H.diagonal().clamp_min(1e-12))
+                try:
+                    delta = -torch.linalg.solve(H, g)
+                except RuntimeError:  # singular (no textured point in view): leave the estimate as it is
+                    break
+                inc = torch.eye(4, dtype=torch.float64)
+                inc[:3, :3] = axis_angle_to_matrix(delta[None, :3])[0]
+                inc[:3, 3] = delta[3:6]
+                Tk, a, b = inc @ Tk, a + float(delta[6]), b + float(delta[7])
+                if float(delta[3:6].norm()) < cfg.converged:
+                    break
+        return Tk.numpy() if self._accept(T0, Tk, a, b, p, cam_i, q, cur, prev) else T
+
+    def _pixel(self, X: Tensor) -> Tensor:
+        """Row-major range-image pixel `[m]` of each point `[m, 3]`."""
+        v, u = cylindrical_pixels(X, self.grid)
+        return v * self.grid.width + u
+
+    def _along_motion(self, T0: Tensor, q: Tensor, prev: AlignFrame) -> Tensor:
+        """The map `[6, 6]` applied to the point-to-plane system: identity but for the translation along the
+        motion d, scaled by √κ. κ = 1 ("full"), 0 ("none"), or ("measured") the cost's second difference along d
+        over the one its Gauss-Newton curvature predicts, clamped to [0, 1]. Why: re-associating the points at
+        every step makes the Gauss-Newton curvature along a tunnel's or highway's length spurious (validation 25:
+        it predicted a rise of 585 for a 0.3 m step where the cost rose by 3-10), and that curvature pins the
+        translation to the network's where only the images see the motion."""
+        cfg = self.config
+        keep = torch.eye(6, dtype=torch.float64)
+        if cfg.geometry_along_motion == "full" or T0[:3, 3].norm() < 0.1:
+            return keep
+        d = T0[:3, 3] / T0[:3, 3].norm()
+        kappa = 0.0
+        if cfg.geometry_along_motion == "measured":
+            h = cfg.curvature_step
+            Hg, _ = self._geometric_system(T0, q, prev)
+            predicted = h * h * float(d @ Hg[3:, 3:] @ d)
+            costs = []
+            for step in (-h, 0.0, h):
+                T = T0.clone()
+                T[:3, 3] += step * d
+                costs.append(self._geometric_cost(T, q, prev))
+            kappa = min(max((costs[0] + costs[2] - 2 * costs[1]) / max(predicted, 1e-12), 0.0), 1.0)
+        keep[3:, 3:] -= (1.0 - math.sqrt(kappa)) * torch.outer(d, d)
+        return keep
+
+    def _accept(self, T0, Tk, a, b, p, cam_i, q, cur: AlignFrame, prev: AlignFrame) -> bool:
+        """The alignment is kept if it lowers the photometric cost, stays within the move limits and, with the
+        check on, does not raise the LiDAR range residual by more than `geometry_tolerance`."""
+        cfg = self.config
+        if not self._cost(Tk, a, b, p, cam_i, cur, prev) < self._cost(T0, 1.0, 0.0, p, cam_i, cur, prev):
+            return False
+        dT = torch.linalg.inv(T0) @ Tk
+        if dT[:3, 3].norm() > cfg.max_translation:
+            return False
+        if torch.rad2deg(rotation_angle(dT[None, :3, :3]))[0] > cfg.max_rotation_deg:
+            return False
+        tol = cfg.geometry_tolerance
+        return tol is None or self.range_residual(Tk, q, prev) <= self.range_residual(T0, q, prev) + tol
+
+    def range_residual(self, T: Tensor, q: Tensor, prev: AlignFrame) -> float:
+        """Mean truncated |range| difference between points q of frame i moved by T and frame i−1's range image
+        at the pixels they land on (m)."""
+        X = _moved(T, q)
+        d = (X.norm(dim=1) - prev.ranges.index_select(0, self._pixel(X))).abs()
+        tau = self.config.geometry_truncation
+        return float(torch.where(torch.isnan(d), torch.full_like(d, tau), d.clamp_max(tau)).mean())
+
+    def _photometric_system(self, Tk, a, b, p, template, target, P) -> tuple[Tensor, Tensor]:
+        """Gauss-Newton normal equations `[8, 8]`, `[8]` of the Huber photometric cost over (ω, ν, a, b), each
+        residual in units of the Huber threshold."""
+        cfg = self.config
+        X = _moved(Tk, p)  # [n, 3] frame i's points in LiDAR frame i−1
+        cam = X @ self.Tr[:3, :3].T + self.Tr[:3, 3]
+        uv, depth = _project(cam, P)
+        ok = _inside(uv, depth, tuple(target.shape[-2:]), cfg.min_depth)
+        s = _sample(target, uv)[ok]  # [m, 3]: I, ∂I/∂u, ∂I/∂v of frame i−1
+        X, cam, uv, template = X[ok], cam[ok], uv[ok], template[ok]
+        r = (s[:, 0] - (a * template + b)) / cfg.huber
+        # ∂(u, v)/∂cam through the projection h = P[:, :3] · cam + P[:, 3]: rows (P_0 − u P_2) / h_2, (P_1 − v P_2) / h_2
+        h2 = cam @ P[2, :3] + P[2, 3]
+        du = (P[0, :3][None] - uv[:, 0:1] * P[2, :3][None]) / h2[:, None]  # [m, 3]
+        dv = (P[1, :3][None] - uv[:, 1:2] * P[2, :3][None]) / h2[:, None]
+        g_X = (s[:, 1:2] * du + s[:, 2:3] * dv) @ self.Tr[:3, :3]  # [m, 3] ∂I/∂X (LiDAR frame i−1)
+        # X' = exp(ω) X + ν: ∂X/∂ω = −[X]×, so ∂I/∂ω = X × ∂I/∂X; ∂I/∂ν = ∂I/∂X
+        J = torch.cat((torch.linalg.cross(X, g_X, dim=1), g_X, -template[:, None], -torch.ones_like(r)[:, None]), 1)
+        Jw = J * (_huber_weights(r, 1.0) / cfg.huber)[:, None]
+        return (Jw.T @ J / cfg.huber).double(), (Jw.T @ r).double()
+
+    def _point_to_plane(self, Tk, q, prev: AlignFrame) -> tuple[Tensor, Tensor, Tensor]:
+        """Points q of frame i moved by Tk, paired by projective association with frame i−1's range image:
+        (moved points `[m, 3]`, normals `[m, 3]`, residuals n · (X − y) `[m]` in units of the Huber threshold)."""
+        cfg = self.config
+        X = _moved(Tk, q)  # [m, 3]
+        pix = self._pixel(X)
+        y, n = prev.grid_xyz.index_select(0, pix), prev.normals.index_select(0, pix)
+        ok = (X - y).norm(dim=1) < cfg.max_pair_distance  # False where the pixel is empty (NaN)
+        X, y, n = X[ok], y[ok], n[ok]
+        return X, n, ((X - y) * n).sum(1) / cfg.geometry_huber
+
+    def _geometric_system(self, Tk, q, prev: AlignFrame) -> tuple[Tensor, Tensor]:
+        """Normal equations `[6, 6]`, `[6]` of the Huber point-to-plane cost over (ω, ν)."""
+        X, n, r = self._point_to_plane(Tk, q, prev)
+        J = torch.cat((torch.linalg.cross(X, n, dim=1), n), 1) / self.config.geometry_huber  # ∂r/∂(ω, ν)
+        Jw = J * _huber_weights(r, 1.0)[:, None]
+        return (Jw.T @ J).double(), (Jw.T @ r).double()
+
+    def _geometric_cost(self, Tk, q, prev: AlignFrame) -> float:
+        """The Huber point-to-plane cost (residuals in units of the threshold), summed over the pairs."""
+        r = self._point_to_plane(Tk, q, prev)[2].abs()
+        return float(torch.where(r <= 1.0, 0.5 * r**2, r - 0.5).sum())
+
+    def _cost(self, Tk, a, b, p, cam_i, cur: AlignFrame, prev: AlignFrame) -> float:
+        """Mean Huber cost at the finest iterated level over the points visible there (points leaving count as
+        the Huber cost of a residual of 1, so that a pose pushing points out of view does not look cheap)."""
+        cfg = self.config
+        level = cfg.finest_level
+        P = self.P[level]
+        template = _sample(cur.pyramid[level][:1], _project(cam_i, P)[0])[:, 0]
+        target = prev.pyramid[level][:1]
+        uv, depth = _project(_moved(Tk, p) @ self.Tr[:3, :3].T + self.Tr[:3, 3], P)
+        ok = _inside(uv, depth, tuple(target.shape[-2:]), cfg.min_depth)
+        r = (_sample(target, uv)[:, 0] - (a * template + b)).abs()
+        hub = torch.where(r <= cfg.huber, 0.5 * r**2, cfg.huber * (r - 0.5 * cfg.huber))
+        out = cfg.huber * (1 - 0.5 * cfg.huber)
+        return float(torch.where(ok, hub, torch.full_like(hub, out)).mean())
+
+
+__all__ = ["AlignFrame", "AlignmentConfig", "DirectAligner", "grey_pyramid", "grid_normals"]
