@@ -16,11 +16,14 @@ def demo_cmd(
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
     workers: int = typer.Option(2, "--workers", help="Simulator processes for the first run."),
 ) -> None:
-    """Simulate a held-out sequence, run the shipped DVLO checkpoint and KISS-ICP on it, evaluate and plot both."""
+    """Simulate a held-out sequence, run the shipped DVLO checkpoint (alone and with direct alignment) and KISS-ICP on
+    it, evaluate and plot them."""
     from dvlo.demo import format_summary, run_demo
 
     summary = run_demo(out, checkpoint, device, workers=workers)
     typer.echo(format_summary(summary))
-    typer.echo(f"\nfigure:      {summary['figure']}\nmetrics:     {out}/dvlo/metrics.json, {out}/kiss-icp/metrics.json"
-               f"\ntrajectories: {out}/dvlo/{summary['sequence']}.txt, {out}/kiss-icp/{summary['sequence']}.txt"
+    methods, seq = list(summary["methods"]), summary["sequence"]
+    typer.echo(f"\nfigure:      {summary['figure']}"
+               f"\nmetrics:     {', '.join(f'{out}/{m}/metrics.json' for m in methods)}"
+               f"\ntrajectories: {', '.join(f'{out}/{m}/{seq}.txt' for m in methods)}"
                f"\nsummary:     {out}/summary.json")
