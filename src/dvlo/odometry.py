@@ -9,8 +9,10 @@ write_kitti_poses("est.txt", odo.poses_cam0)   # camera-0 trajectory, as KITTI p
 ```
 
 Every frame is encoded once (`DVLO.encode`); the previous frame's features are kept, so a step costs one encoding
-plus one `DVLO.estimate`. The network predicts T(i), mapping LiDAR points of frame i into frame i−1 (spec
-architecture.md conventions); poses chain as W_i = W_{i−1} · T(i), with W_0 = I.
+plus one `DVLO.estimate`. With `alignment=AlignmentConfig()` each estimate is then refined by direct alignment of
+the two images and scans (`dvlo.direct_alignment`, not the paper's network). The network predicts T(i), mapping
+LiDAR points of frame i into frame i−1 (spec architecture.md conventions); poses chain as W_i = W_{i−1} · T(i),
+with W_0 = I.
 """
 
 from __future__ import annotations
@@ -22,12 +24,12 @@ import torch
 
 from dvlo.checkpoint import load_checkpoint
 from dvlo.data.calib import Calib, read_calib
+from dvlo.direct_alignment import AlignFrame, AlignmentConfig, DirectAligner
 from dvlo.errors import DvloInputError
 from dvlo.model.config import DVLOConfig
 from dvlo.model.dvlo import DVLO, check_finest_level
 from dvlo.model.inputs import batch_frames
 from dvlo.model.set_conv import PointLevel
-from dvlo.direct_alignment import AlignFrame, AlignmentConfig, DirectAligner
 
 
 def lidar_to_cam0_poses(poses_lidar: np.ndarray, calib: Calib) -> np.ndarray:
