@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from dvlo.data.calib import Calib
-from dvlo.geometry.projection import CylindricalGrid, cylindrical_index, cylindrical_pixels
+from dvlo.geometry.projection import CylindricalGrid, cylindrical_index, cylindrical_pixels, project_to_image
 from dvlo.geometry.se3 import axis_angle_to_matrix, rotation_angle
 
 
@@ -135,12 +135,6 @@ def _with_gradients(grey: Tensor) -> Tensor:
     return torch.stack((grey, du, dv))
 
 
-def _project(cam: Tensor, P: Tensor) -> tuple[Tensor, Tensor]:
-    """Camera-0 points `[N, 3]` -> pixels `[N, 2]` and the homogeneous depth `[N]` through P `[3, 4]`."""
-    h = cam @ P[:, :3].T + P[:, 3]
-    return h[:, :2] / h[:, 2:].clamp_min(1e-6), h[:, 2]
-
-
 def _inside(uv: Tensor, depth: Tensor, hw: tuple[int, int], min_depth: float, margin: float = 1.0) -> Tensor:
     h, w = hw
     return ((depth > min_depth) & (uv[:, 0] >= margin) & (uv[:, 0] <= w - 1 - margin)
@@ -158,6 +152,12 @@ def _moved(T: Tensor, points: Tensor) -> Tensor:
     """Points `[n, 3]` (float32) moved by the float64 pose T `[4, 4]`."""
     T = T.float()
     return points @ T[:3, :3].T + T[:3, 3]
+
+
+def _huber(r: Tensor, delta: float) -> Tensor:
+    """The Huber loss of each residual."""
+    a = r.abs()
+    return torch.where(a <= delta, 0.5 * a**2, delta * (a - 0.5 * delta))
 
 
 def _huber_weights(r: Tensor, delta: float) -> Tensor:
@@ -191,13 +191,12 @@ class DirectAligner:
         if cur.pyramid is None or prev.pyramid is None:
             return T
         p = cur.scan  # [N, 3] LiDAR frame i
-        uv0, d0 = _project(p @ self.Tr[:3, :3].T + self.Tr[:3, 3], self.P[0])
+        uv0, d0, _ = project_to_image(p, self.P[0], self.Tr)
         p = p[_inside(uv0, d0, tuple(cur.pyramid[0].shape[-2:]), cfg.min_depth, margin=2.0)]
         if len(p) < 50:  # nothing to align: a black image, or no point in front of the camera
             return T
         p = _subset(p, cfg.max_points, cfg.seed)  # [n, 3] the photometric points
-        cam_i = p @ self.Tr[:3, :3].T + self.Tr[:3, 3]
-        if float(_sample(cur.pyramid[0][:1], _project(cam_i, self.P[0])[0]).std()) < 1e-3:
+        if float(_sample(cur.pyramid[0][:1], project_to_image(p, self.P[0], self.Tr)[0]).std()) < 1e-3:
             return T  # a black or flat image: nothing for the images to see
         q = _subset(cur.scan, cfg.geometry_points, cfg.seed + 1)  # [m, 3] the LiDAR points, all around
 
@@ -206,7 +205,7 @@ class DirectAligner:
         Tk, a, b = T0.clone(), 1.0, 0.0
         for level in range(cfg.levels - 1, cfg.finest_level - 1, -1):  # coarse to fine
             P = self.P[level]
-            template = _sample(cur.pyramid[level][:1], _project(cam_i, P)[0])[:, 0]  # [n] I_i at p_k
+            template = _sample(cur.pyramid[level][:1], project_to_image(p, P, self.Tr)[0])[:, 0]  # [n] I_i at p_k
             for _ in range(cfg.iterations):
                 H, g = self._photometric_system(Tk, a, b, p, template, prev.pyramid[level], P)
                 if cfg.geometry_weight > 0:
@@ -224,7 +223,7 @@ class DirectAligner:
                 Tk, a, b = inc @ Tk, a + float(delta[6]), b + float(delta[7])
                 if float(delta[3:6].norm()) < cfg.converged:
                     break
-        return Tk.numpy() if self._accept(T0, Tk, a, b, p, cam_i, q, cur, prev) else T
+        return Tk.numpy() if self._accept(T0, Tk, a, b, p, q, cur, prev) else T
 
     def _pixel(self, X: Tensor) -> Tensor:
         """Row-major range-image pixel `[m]` of each point `[m, 3]`."""
@@ -257,11 +256,11 @@ class DirectAligner:
         keep[3:, 3:] -= (1.0 - math.sqrt(kappa)) * torch.outer(d, d)
         return keep
 
-    def _accept(self, T0, Tk, a, b, p, cam_i, q, cur: AlignFrame, prev: AlignFrame) -> bool:
+    def _accept(self, T0, Tk, a, b, p, q, cur: AlignFrame, prev: AlignFrame) -> bool:
         """The alignment is kept if it lowers the photometric cost, stays within the move limits and, with the
         check on, does not raise the LiDAR range residual by more than `geometry_tolerance`."""
         cfg = self.config
-        if not self._cost(Tk, a, b, p, cam_i, cur, prev) < self._cost(T0, 1.0, 0.0, p, cam_i, cur, prev):
+        if not self._cost(Tk, a, b, p, cur, prev) < self._cost(T0, 1.0, 0.0, p, cur, prev):
             return False
         dT = torch.linalg.inv(T0) @ Tk
         if dT[:3, 3].norm() > cfg.max_translation:
@@ -284,8 +283,7 @@ class DirectAligner:
         residual in units of the Huber threshold."""
         cfg = self.config
         X = _moved(Tk, p)  # [n, 3] frame i's points in LiDAR frame i−1
-        cam = X @ self.Tr[:3, :3].T + self.Tr[:3, 3]
-        uv, depth = _project(cam, P)
+        uv, depth, cam = project_to_image(X, P, self.Tr)
         ok = _inside(uv, depth, tuple(target.shape[-2:]), cfg.min_depth)
         s = _sample(target, uv)[ok]  # [m, 3]: I, ∂I/∂u, ∂I/∂v of frame i−1
         X, cam, uv, template = X[ok], cam[ok], uv[ok], template[ok]
@@ -320,22 +318,20 @@ class DirectAligner:
 
     def _geometric_cost(self, Tk, q, prev: AlignFrame) -> float:
         """The Huber point-to-plane cost (residuals in units of the threshold), summed over the pairs."""
-        r = self._point_to_plane(Tk, q, prev)[2].abs()
-        return float(torch.where(r <= 1.0, 0.5 * r**2, r - 0.5).sum())
+        return float(_huber(self._point_to_plane(Tk, q, prev)[2], 1.0).sum())
 
-    def _cost(self, Tk, a, b, p, cam_i, cur: AlignFrame, prev: AlignFrame) -> float:
+    def _cost(self, Tk, a, b, p, cur: AlignFrame, prev: AlignFrame) -> float:
         """Mean Huber cost at the finest iterated level over the points visible there (points leaving count as
         the Huber cost of a residual of 1, so that a pose pushing points out of view does not look cheap)."""
         cfg = self.config
         level = cfg.finest_level
         P = self.P[level]
-        template = _sample(cur.pyramid[level][:1], _project(cam_i, P)[0])[:, 0]
+        template = _sample(cur.pyramid[level][:1], project_to_image(p, P, self.Tr)[0])[:, 0]
         target = prev.pyramid[level][:1]
-        uv, depth = _project(_moved(Tk, p) @ self.Tr[:3, :3].T + self.Tr[:3, 3], P)
+        uv, depth, _ = project_to_image(_moved(Tk, p), P, self.Tr)
         ok = _inside(uv, depth, tuple(target.shape[-2:]), cfg.min_depth)
-        r = (_sample(target, uv)[:, 0] - (a * template + b)).abs()
-        hub = torch.where(r <= cfg.huber, 0.5 * r**2, cfg.huber * (r - 0.5 * cfg.huber))
-        out = cfg.huber * (1 - 0.5 * cfg.huber)
+        hub = _huber(_sample(target, uv)[:, 0] - (a * template + b), cfg.huber)
+        out = cfg.huber * (1 - 0.5 * cfg.huber)  # the Huber loss of a residual of 1
         return float(torch.where(ok, hub, torch.full_like(hub, out)).mean())
 
 
