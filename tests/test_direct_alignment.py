@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -106,3 +108,60 @@ def test_grid_normals_of_a_wall_and_a_depth_jump():
     inner = n[1:-1, [1, 7]]  # rows 0 and 4 have no row above / below; columns next to the jump are cut
     assert np.allclose(np.abs(inner[..., 0]), 1.0, atol=1e-5) and np.allclose(inner[..., 1:], 0.0, atol=1e-5)
     assert np.isnan(n[:, 3:6]).all() and np.isnan(n[0]).all() and np.isnan(n[-1]).all()
+
+
+def test_points_hidden_behind_a_pole_are_not_visible():
+    """A wall 20 m ahead and a 0.6 m wide pole 8 m ahead: the wall behind the pole (as the camera, 0.27 m ahead of
+    the LiDAR, sees it) is hidden; the wall beside it and the pole itself are visible."""
+    y, z = np.meshgrid(np.arange(-5.0, 5.0, 0.05), np.arange(-1.5, 1.5, 0.05))
+    wall = np.stack((np.full(y.size, 20.0), y.ravel(), z.ravel()), 1)
+    py, pz = np.meshgrid(np.arange(-0.3, 0.3, 0.02), np.arange(-1.5, 1.5, 0.02))
+    pole = np.stack((np.full(py.size, 8.0), py.ravel(), pz.ravel()), 1)
+    al = DirectAligner(kitti_calib())
+    image = np.random.default_rng(0).integers(0, 255, (376, 1241, 3), dtype=np.uint8)
+    frame = al.frame(np.concatenate((wall, pole)), image)
+    seen = al.visible(torch.as_tensor(wall, dtype=torch.float32), frame).numpy()
+    inner = (np.abs(wall[:, 1]) < 0.5) & (np.abs(wall[:, 2]) < 1.0)  # behind the pole from the camera
+    outer = np.abs(wall[:, 1]) > 1.2
+    assert not seen[inner].any() and seen[outer].all()
+    assert al.visible(torch.as_tensor(pole, dtype=torch.float32), frame).all()
+    no_test = DirectAligner(kitti_calib(), AlignmentConfig(occlusion_ratio=None))
+    assert no_test.visible(torch.as_tensor(wall, dtype=torch.float32), no_test.frame(wall, image)).all()
+
+
+def _scan_of(centre: np.ndarray, sphere: tuple[np.ndarray, float]) -> np.ndarray:
+    """Noise-free LiDAR points from `centre` on a 64×1800 beam pattern: a ball (centre, radius), the ground 1.73 m
+    below and a wall 30 m ahead, whichever each beam meets first (LiDAR-frame coordinates of that centre)."""
+    el = np.radians(np.linspace(2.0, -24.8, 64))
+    az = np.radians(np.arange(1800) * 0.2)
+    d = np.stack(np.broadcast_arrays(np.cos(el)[:, None] * np.cos(az), np.cos(el)[:, None] * np.sin(az),
+                                     np.sin(el)[:, None]), -1).reshape(-1, 3)
+    t = np.full(len(d), np.inf)
+    ground = -1.73 / np.where(d[:, 2] < -1e-6, d[:, 2], -1e-6)
+    wall = (30.0 - centre[0]) / np.where(d[:, 0] > 1e-6, d[:, 0], 1e-6)
+    t = np.minimum(np.where(d[:, 2] < -1e-6, ground, np.inf), np.where(d[:, 0] > 1e-6, wall, np.inf))
+    c, rad = sphere[0] - centre, sphere[1]
+    b = d @ c
+    disc = b**2 - (c @ c - rad**2)
+    ball = np.where(disc > 0, b - np.sqrt(np.maximum(disc, 0)), np.inf)
+    t = np.minimum(t, np.where(ball > 0, ball, np.inf))
+    keep = np.isfinite(t) & (t < 80)
+    return (d[keep] * t[keep, None]).astype(np.float32)
+
+
+def test_no_normals_across_creases_leaves_little_pitch_bias_at_the_true_pose():
+    """Frames 1 m apart before a wall, a ball and the ground, noise-free: at the true pose the Gauss-Newton step of
+    the point-to-plane term alone is the bias of its objective. Normals across the wall's foot (a crease) tilt
+    and pull the pitch by 5 mdeg; without them it is under 2 (frame i−1's normals alone, to see the check alone)."""
+    ball = (np.array([8.0, 2.0, 0.0]), 2.0)
+    prev_scan, cur_scan = _scan_of(np.zeros(3), ball), _scan_of(np.array([1.0, 0.0, 0.0]), ball)
+    T = torch.eye(4, dtype=torch.float64)
+    T[0, 3] = 1.0  # frame i -> i−1: 1 m forward
+    pitch = {}
+    for ratio in (None, 3.0):
+        al = DirectAligner(kitti_calib(), AlignmentConfig(normal_crease_ratio=ratio, geometry_normals="target",
+                                                          geometry_points=100_000))
+        cur, prev = al.frame(cur_scan, None), al.frame(prev_scan, None)
+        H, g = al._geometric_system(T, *al._plane_points(cur), prev)
+        pitch[ratio] = abs(math.degrees(float(torch.linalg.solve(H, -g)[1]))) * 1000  # mdeg
+    assert pitch[3.0] < 2.0 and pitch[None] > 2 * pitch[3.0], pitch

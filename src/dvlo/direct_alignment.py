@@ -18,6 +18,12 @@ Huber weights, coarse to fine on a grey image pyramid. The cost has two terms:
   length to the network's estimate; `geometry_along_motion="measured"` scales it to the curvature the cost really
   has there, so that the images decide that direction where the LiDAR cannot.
 
+Frame i's points that one of the two cameras cannot see are left out of the photometric term (`occlusion_ratio`):
+a point behind a nearer one, as that camera sees the frame's own LiDAR points, at a coarse level. Why: the camera
+sits 0.27 m ahead of the LiDAR and frame i−1's camera a step behind, so some points lie on a surface the image
+does not show there, and those residuals pull the pose along the motion (simulated suburban, images only: a
+forward bias of 7.7 mm a frame; none with the simulator's true visibility, 0.9 mm with this test).
+
 The result is kept only if it lowers the photometric cost, moves less than the limits, and does not raise the
 LiDAR range residual by more than `geometry_tolerance`: a large moving vehicle near the camera can pull the image
 term onto itself (validation 07, images only: 0.4-1.2 m off where the network was within 0.1 m; the range
@@ -59,14 +65,27 @@ class AlignmentConfig:
     geometry_huber: float = 0.1  # m, Huber threshold of the point-to-plane residual
     max_pair_distance: float = 1.0  # m: farther point pairs of the point-to-plane term are not pairs
     normal_step: tuple[int, int] = (1, 1)  # (rows, columns) to the neighbours that give a range pixel's normal
+    normal_crease_ratio: float | None = 3.0  # no normal where the beam above lies this many times farther than
+    # the one below, or nearer (a wall's foot, a curb): a normal across a crease is tilted and biased the pitch
+    geometry_normals: Literal["target", "symmetric"] = "symmetric"  # the plane of a pair: frame i−1's normal
+    # ("target": frame i's raw points against it), or the mean of both frames' normals ("symmetric": frame i's
+    # range-image points), whose residual is not biased by the surfaces' curvature
     geometry_along_motion: Literal["full", "measured", "none"] = "measured"  # how much the point-to-plane term
     # may move the translation along the motion: "full" (plain Gauss-Newton), "none" (left to the images), or
     # "measured": its Gauss-Newton curvature along the motion scaled down to the cost's measured curvature there
     curvature_step: float = 0.3  # m: the step of that measurement (second difference of the cost)
     geometry_tolerance: float | None = 0.01  # m: how much the LiDAR range residual may rise; None: no check
+    photometric_tolerance: float = 0.05  # how much (relative) the photometric cost may rise where the LiDAR term
+    # moved the pose (a strict "lower" refused a LiDAR-led 0.14 m correction of validation 07's frame 86 for a 1 %
+    # rise, the images there pulling forward)
     geometry_truncation: float = 0.5  # m: range residuals are truncated here (and empty pixels count this)
     geometry_points: int = 8000  # frame-i points of the LiDAR terms (a fixed random subset of the whole scan)
     seed: int = 0  # of the point subsets (deterministic)
+    occlusion_ratio: float | None = 0.15  # a point is hidden from a camera if it lies this much (relative) farther
+    # than the nearest of that frame's own LiDAR points around its pixel; None: no occlusion test
+    occlusion_level: int = 2  # the pyramid level of that depth buffer: a pixel covers 4×4 image pixels, about one
+    # LiDAR row apart
+    occlusion_window: int = 3  # the depth buffer's pixels look for the nearest point over this window
 
 
 @dataclass(frozen=True)
@@ -78,6 +97,7 @@ class AlignFrame:
     grid_xyz: Tensor  # [H·W, 3] the point of each range-image pixel (row-major), NaN where empty
     normals: Tensor  # [H·W, 3] unit normals, 0 where the neighbours do not give one (such pairs then weigh 0)
     ranges: Tensor  # [H·W] the range of each pixel's point, NaN where empty
+    depth_buffer: Tensor | None  # [H_z, W_z] nearest camera depth of the frame's points around each pixel (inf: none)
 
 
 def grey_pyramid(image: np.ndarray, levels: int, first: int = 0) -> list[Tensor]:
@@ -94,7 +114,7 @@ def grey_pyramid(image: np.ndarray, levels: int, first: int = 0) -> list[Tensor]
     return [_with_gradients(g) if l >= first else g[None] for l, g in enumerate(greys)]
 
 
-def grid_normals(xyz: Tensor, step: tuple[int, int] = (1, 1)) -> Tensor:
+def grid_normals(xyz: Tensor, step: tuple[int, int] = (1, 1), crease_ratio: float | None = None) -> Tensor:
     """Normals of a range image `[H, W, 3]` (NaN where empty) from its neighbours `step` = (rows, columns) away:
     the cross product of the azimuth difference (columns wrap) and the beam difference (rows do not). NaN at the top
     and bottom and across depth jumps, where a neighbour lies farther than 0.1·range + 0.5 m from the pixel's point.
@@ -108,9 +128,12 @@ def grid_normals(xyz: Tensor, step: tuple[int, int] = (1, 1)) -> Tensor:
     far = torch.zeros_like(limit, dtype=torch.bool)
     for nb in (left, right, up, down):
         far |= (nb - xyz).norm(dim=-1, keepdim=True) > limit
+    if crease_ratio is not None:  # a crease: the beam above and the one below lie at very different distances
+        du, dd = (up - xyz).norm(dim=-1, keepdim=True), (down - xyz).norm(dim=-1, keepdim=True)
+        far |= torch.maximum(du, dd) > crease_ratio * torch.minimum(du, dd)
     n = torch.linalg.cross(right - left, down - up, dim=-1)
     n = n / n.norm(dim=-1, keepdim=True)
-    return torch.where(far | torch.isnan(n), torch.full_like(n, float("nan")), n)
+    return torch.where(far | torch.isnan(n) | torch.isnan(xyz[..., :1]), torch.full_like(n, float("nan")), n)
 
 
 def _level_projection(P: np.ndarray, level: int) -> np.ndarray:
@@ -175,6 +198,7 @@ class DirectAligner:
         self.P = [torch.as_tensor(_level_projection(calib.P2, l), dtype=torch.float32)
                   for l in range(self.config.levels)]
         self.grid = CylindricalGrid()  # the HDL-64E's 64×1800 range image, for the LiDAR terms
+        self.refused = 0  # refinements refused so far (the input pose was handed back)
 
     def frame(self, scan: np.ndarray, image: np.ndarray | None) -> AlignFrame:
         """One frame's alignment inputs, computed once: it is frame i of one step and frame i−1 of the next."""
@@ -182,8 +206,34 @@ class DirectAligner:
         pyramid = None if image is None else grey_pyramid(image, self.config.levels, self.config.finest_level)
         index = cylindrical_index(p[None], torch.ones(1, len(p), dtype=torch.bool), self.grid)[0]  # [H, W]
         xyz = torch.where((index >= 0)[..., None], p[index.clamp_min(0)], torch.full((*index.shape, 3), math.nan))
-        normals = grid_normals(xyz, self.config.normal_step).nan_to_num(0.0)
-        return AlignFrame(p, pyramid, xyz.view(-1, 3), normals.view(-1, 3), xyz.norm(dim=-1).view(-1))
+        normals = grid_normals(xyz, self.config.normal_step, self.config.normal_crease_ratio).nan_to_num(0.0)
+        zbuf = None
+        if pyramid is not None and self.config.occlusion_ratio is not None:
+            zbuf = self._depth_buffer(p, tuple(pyramid[self.config.occlusion_level].shape[-2:]))
+        return AlignFrame(p, pyramid, xyz.view(-1, 3), normals.view(-1, 3), xyz.norm(dim=-1).view(-1), zbuf)
+
+    def _buffer_pixels(self, X: Tensor, hw: tuple[int, int]) -> tuple[Tensor, Tensor, Tensor]:
+        """Points `[n, 3]` (LiDAR) -> (row-major pixel `[n]` of the occlusion level, camera depth `[n]`, in view `[n]`)."""
+        uv, depth, _ = project_to_image(X, self.P[self.config.occlusion_level], self.Tr)
+        u, v = uv.round().long().unbind(-1)
+        ok = (depth > self.config.min_depth) & (u >= 0) & (u < hw[1]) & (v >= 0) & (v < hw[0])
+        return (v * hw[1] + u) * ok, depth, ok
+
+    def _depth_buffer(self, p: Tensor, hw: tuple[int, int]) -> Tensor:
+        """The nearest camera depth of points p around each pixel of the occlusion level `[H_z, W_z]`."""
+        pix, depth, ok = self._buffer_pixels(p, hw)
+        z = torch.full((hw[0] * hw[1],), math.inf).scatter_reduce(0, pix[ok], depth[ok], "amin")
+        k = self.config.occlusion_window
+        return -F.max_pool2d(-z.view(1, 1, *hw), k, 1, k // 2)[0, 0]  # a min filter
+
+    def visible(self, X: Tensor, frame: AlignFrame) -> Tensor:
+        """Points `[n, 3]` in a frame's LiDAR coordinates -> `[n]` True unless hidden in that frame's image: farther
+        than `1 + occlusion_ratio` times the nearest depth in its depth buffer."""
+        if frame.depth_buffer is None:
+            return torch.ones(len(X), dtype=torch.bool)
+        pix, depth, ok = self._buffer_pixels(X, tuple(frame.depth_buffer.shape))
+        nearest = frame.depth_buffer.view(-1).index_select(0, pix)
+        return ~ok | (depth <= nearest * (1.0 + self.config.occlusion_ratio))
 
     def refine(self, T: np.ndarray, cur: AlignFrame, prev: AlignFrame) -> np.ndarray:
         """T `[4, 4]` (frame i -> i−1, LiDAR) -> the refined T; the input T where the alignment is refused."""
@@ -193,23 +243,26 @@ class DirectAligner:
         p = cur.scan  # [N, 3] LiDAR frame i
         uv0, d0, _ = project_to_image(p, self.P[0], self.Tr)
         p = p[_inside(uv0, d0, tuple(cur.pyramid[0].shape[-2:]), cfg.min_depth, margin=2.0)]
+        p = p[self.visible(p, cur)]
         if len(p) < 50:  # nothing to align: a black image, or no point in front of the camera
             return T
         p = _subset(p, cfg.max_points, cfg.seed)  # [n, 3] the photometric points
         if float(_sample(cur.pyramid[0][:1], project_to_image(p, self.P[0], self.Tr)[0]).std()) < 1e-3:
             return T  # a black or flat image: nothing for the images to see
         q = _subset(cur.scan, cfg.geometry_points, cfg.seed + 1)  # [m, 3] the LiDAR points, all around
+        x, xn = self._plane_points(cur)  # [m', 3] those of the point-to-plane term, their normals [m', 3] or None
 
         T0 = torch.as_tensor(T, dtype=torch.float64)  # poses stay float64; `_moved` applies them in float32
-        keep = self._along_motion(T0, q, prev) if cfg.geometry_weight > 0 else None  # [6, 6]
+        keep = self._along_motion(T0, x, xn, prev) if cfg.geometry_weight > 0 else None  # [6, 6]
         Tk, a, b = T0.clone(), 1.0, 0.0
         for level in range(cfg.levels - 1, cfg.finest_level - 1, -1):  # coarse to fine
             P = self.P[level]
-            template = _sample(cur.pyramid[level][:1], project_to_image(p, P, self.Tr)[0])[:, 0]  # [n] I_i at p_k
+            pl = p[self.visible(_moved(Tk, p), prev)]  # [n_l, 3] those frame i−1's camera sees too
+            template = _sample(cur.pyramid[level][:1], project_to_image(pl, P, self.Tr)[0])[:, 0]  # [n_l] I_i at p_k
             for _ in range(cfg.iterations):
-                H, g = self._photometric_system(Tk, a, b, p, template, prev.pyramid[level], P)
+                H, g = self._photometric_system(Tk, a, b, pl, template, prev.pyramid[level], P)
                 if cfg.geometry_weight > 0:
-                    Hg, gg = self._geometric_system(Tk, q, prev)
+                    Hg, gg = self._geometric_system(Tk, x, xn, prev)
                     H[:6, :6] += cfg.geometry_weight * (keep @ Hg @ keep)
                     g[:6] += cfg.geometry_weight * (keep @ gg)
                 H = H + cfg.damping * torch.diag(H.diagonal().clamp_min(1e-12))
@@ -223,14 +276,30 @@ class DirectAligner:
                 Tk, a, b = inc @ Tk, a + float(delta[6]), b + float(delta[7])
                 if float(delta[3:6].norm()) < cfg.converged:
                     break
-        return Tk.numpy() if self._accept(T0, Tk, a, b, p, q, cur, prev) else T
+        if self._accept(T0, Tk, a, b, p, q, cur, prev):
+            return Tk.numpy()
+        self.refused += 1
+        return T
 
     def _pixel(self, X: Tensor) -> Tensor:
         """Row-major range-image pixel `[m]` of each point `[m, 3]`."""
         v, u = cylindrical_pixels(X, self.grid)
         return v * self.grid.width + u
 
-    def _along_motion(self, T0: Tensor, q: Tensor, prev: AlignFrame) -> Tensor:
+    def _plane_points(self, cur: AlignFrame) -> tuple[Tensor, Tensor | None]:
+        """Frame i's points of the point-to-plane term, a fixed random subset: its raw points (normals None), or
+        with symmetric normals the points of its range image that have a normal, with those normals. (The range
+        check keeps the raw points: on a tunnel's walls, seen at grazing angles, the range-image points raised its
+        residual at the right pose by just over 1 cm and so refused 9 of validation 41's tunnel frames.)"""
+        cfg = self.config
+        if cfg.geometry_normals == "target":
+            return _subset(cur.scan, cfg.geometry_points, cfg.seed + 1), None
+        has = (cur.normals != 0).any(1) & ~cur.grid_xyz[:, 0].isnan()  # (an empty pixel may get a normal from its
+        # neighbours; it has no point)
+        both = _subset(torch.cat((cur.grid_xyz[has], cur.normals[has]), 1), cfg.geometry_points, cfg.seed + 1)
+        return both[:, :3], both[:, 3:]
+
+    def _along_motion(self, T0: Tensor, q: Tensor, qn: Tensor | None, prev: AlignFrame) -> Tensor:
         """The map `[6, 6]` applied to the point-to-plane system: identity but for the translation along the
         motion d, scaled by √κ. κ = 1 ("full"), 0 ("none"), or ("measured") the cost's second difference along d
         over the one its Gauss-Newton curvature predicts, clamped to [0, 1]. Why: re-associating the points at
@@ -245,22 +314,25 @@ class DirectAligner:
         kappa = 0.0
         if cfg.geometry_along_motion == "measured":
             h = cfg.curvature_step
-            Hg, _ = self._geometric_system(T0, q, prev)
+            Hg, _ = self._geometric_system(T0, q, qn, prev)
             predicted = h * h * float(d @ Hg[3:, 3:] @ d)
             costs = []
             for step in (-h, 0.0, h):
                 T = T0.clone()
                 T[:3, 3] += step * d
-                costs.append(self._geometric_cost(T, q, prev))
+                costs.append(self._geometric_cost(T, q, qn, prev))
             kappa = min(max((costs[0] + costs[2] - 2 * costs[1]) / max(predicted, 1e-12), 0.0), 1.0)
         keep[3:, 3:] -= (1.0 - math.sqrt(kappa)) * torch.outer(d, d)
         return keep
 
     def _accept(self, T0, Tk, a, b, p, q, cur: AlignFrame, prev: AlignFrame) -> bool:
-        """The alignment is kept if it lowers the photometric cost, stays within the move limits and, with the
-        check on, does not raise the LiDAR range residual by more than `geometry_tolerance`."""
+        """The alignment is kept if it does not raise the photometric cost by more than `photometric_tolerance`
+        (relative; strictly lower with images only), stays within the move limits and, with the check on, does not
+        raise the LiDAR range residual by more than `geometry_tolerance`."""
         cfg = self.config
-        if not self._cost(Tk, a, b, p, cur, prev) < self._cost(T0, 1.0, 0.0, p, cur, prev):
+        p = p[self.visible(_moved(T0, p), prev) & self.visible(_moved(Tk, p), prev)]  # the same points for both
+        rise = 1.0 + (cfg.photometric_tolerance if cfg.geometry_weight > 0 else 0.0)
+        if not self._cost(Tk, a, b, p, cur, prev) < rise * self._cost(T0, 1.0, 0.0, p, cur, prev):
             return False
         dT = torch.linalg.inv(T0) @ Tk
         if dT[:3, 3].norm() > cfg.max_translation:
@@ -298,27 +370,33 @@ class DirectAligner:
         Jw = J * (_huber_weights(r, 1.0) / cfg.huber)[:, None]
         return (Jw.T @ J / cfg.huber).double(), (Jw.T @ r).double()
 
-    def _point_to_plane(self, Tk, q, prev: AlignFrame) -> tuple[Tensor, Tensor, Tensor]:
+    def _point_to_plane(self, Tk, q, qn, prev: AlignFrame) -> tuple[Tensor, Tensor, Tensor]:
         """Points q of frame i moved by Tk, paired by projective association with frame i−1's range image:
-        (moved points `[m, 3]`, normals `[m, 3]`, residuals n · (X − y) `[m]` in units of the Huber threshold)."""
+        (moved points `[m, 3]`, normals `[m, 3]`, residuals n · (X − y) `[m]` in units of the Huber threshold).
+        With q's own normals qn, n is the mean of both normals (Rusinkiewicz's symmetric objective, its Jacobian
+        taken with n fixed): on a curved surface X and y lie on either side of one pair's tangent planes, and the
+        target's alone left a systematic pitch of 4 mdeg a frame at the true pose (simulated suburban)."""
         cfg = self.config
         X = _moved(Tk, q)  # [m, 3]
         pix = self._pixel(X)
         y, n = prev.grid_xyz.index_select(0, pix), prev.normals.index_select(0, pix)
-        ok = (X - y).norm(dim=1) < cfg.max_pair_distance  # False where the pixel is empty (NaN)
+        ok = ((X - y).norm(dim=1) < cfg.max_pair_distance) & (n != 0).any(1)  # empty pixels fail both (NaN, 0)
         X, y, n = X[ok], y[ok], n[ok]
+        if qn is not None:
+            nx = qn[ok] @ Tk[:3, :3].float().T  # frame i's normals in frame i−1
+            n = F.normalize(n + torch.where(((nx * n).sum(1) < 0)[:, None], -nx, nx), dim=1)
         return X, n, ((X - y) * n).sum(1) / cfg.geometry_huber
 
-    def _geometric_system(self, Tk, q, prev: AlignFrame) -> tuple[Tensor, Tensor]:
+    def _geometric_system(self, Tk, q, qn, prev: AlignFrame) -> tuple[Tensor, Tensor]:
         """Normal equations `[6, 6]`, `[6]` of the Huber point-to-plane cost over (ω, ν)."""
-        X, n, r = self._point_to_plane(Tk, q, prev)
+        X, n, r = self._point_to_plane(Tk, q, qn, prev)
         J = torch.cat((torch.linalg.cross(X, n, dim=1), n), 1) / self.config.geometry_huber  # ∂r/∂(ω, ν)
         Jw = J * _huber_weights(r, 1.0)[:, None]
         return (Jw.T @ J).double(), (Jw.T @ r).double()
 
-    def _geometric_cost(self, Tk, q, prev: AlignFrame) -> float:
+    def _geometric_cost(self, Tk, q, qn, prev: AlignFrame) -> float:
         """The Huber point-to-plane cost (residuals in units of the threshold), summed over the pairs."""
-        return float(_huber(self._point_to_plane(Tk, q, prev)[2], 1.0).sum())
+        return float(_huber(self._point_to_plane(Tk, q, qn, prev)[2], 1.0).sum())
 
     def _cost(self, Tk, a, b, p, cur: AlignFrame, prev: AlignFrame) -> float:
         """Mean Huber cost at the finest iterated level over the points visible there (points leaving count as
