@@ -13,21 +13,23 @@ Huber weights, coarse to fine on a grey image pyramid. The cost has two terms:
 
 - photometric: frame i's LiDAR points seen by the colour camera, r_k = I_{i−1}(π(T p_k)) − (a · I_i(π(p_k)) + b);
 - point-to-plane (`geometry_weight`): frame i's points all around the car against frame i−1's range image and its
-  normals (projective association), r_k = n · (T p_k − y_k). Its Gauss-Newton curvature along the motion is
-  spurious where surfaces run along it (re-association at every step), and would pin a tunnel's or a highway's
-  length to the network's estimate; `geometry_along_motion="measured"` scales it to the curvature the cost really
-  has there, so that the images decide that direction where the LiDAR cannot.
+  normals (projective association), r_k = n · (T p_k − y_k), n the mean of both frames' normals
+  (`geometry_normals`) and none across a crease (`normal_crease_ratio`): both against a pitch bias. Its
+  Gauss-Newton curvature along the motion is spurious where surfaces run along it (re-association at every step),
+  and would pin a tunnel's or a highway's length to the network's estimate; `geometry_along_motion="measured"`
+  scales it to the curvature the cost really has there, so that the images decide that direction where the LiDAR
+  cannot.
 
 Frame i's points that one of the two cameras cannot see are left out of the photometric term (`occlusion_ratio`):
 a point behind a nearer one, as that camera sees the frame's own LiDAR points, at a coarse level. Why: the camera
 sits 0.27 m ahead of the LiDAR and frame i−1's camera a step behind, so some points lie on a surface the image
 does not show there, and those residuals pull the pose along the motion (simulated suburban, images only: a
-forward bias of 7.7 mm a frame; none with the simulator's true visibility, 0.9 mm with this test).
+forward bias of 7.7 mm a frame; none with the simulator's true visibility, 0.2 mm with this test).
 
-The result is kept only if it lowers the photometric cost, moves less than the limits, and does not raise the
-LiDAR range residual by more than `geometry_tolerance`: a large moving vehicle near the camera can pull the image
-term onto itself (validation 07, images only: 0.4-1.2 m off where the network was within 0.1 m; the range
-residual rose by 0.07-0.15 m there, and moved by under 0.003 m on good alignments).
+The result is kept only if it raises the photometric cost by at most `photometric_tolerance`, moves less than the
+limits, and does not raise the LiDAR range residual by more than `geometry_tolerance`: a large moving vehicle near
+the camera can pull the image term onto itself (validation 07, images only: 0.4-1.2 m off where the network was
+within 0.1 m; the range residual rose by 0.07-0.15 m there, and moved by under 0.003 m on good alignments).
 """
 
 from __future__ import annotations
@@ -69,7 +71,7 @@ class AlignmentConfig:
     # the one below, or nearer (a wall's foot, a curb): a normal across a crease is tilted and biased the pitch
     geometry_normals: Literal["target", "symmetric"] = "symmetric"  # the plane of a pair: frame i−1's normal
     # ("target": frame i's raw points against it), or the mean of both frames' normals ("symmetric": frame i's
-    # range-image points), whose residual is not biased by the surfaces' curvature
+    # range-image points), whose residual is less biased by the surfaces' curvature
     geometry_along_motion: Literal["full", "measured", "none"] = "measured"  # how much the point-to-plane term
     # may move the translation along the motion: "full" (plain Gauss-Newton), "none" (left to the images), or
     # "measured": its Gauss-Newton curvature along the motion scaled down to the cost's measured curvature there
@@ -79,7 +81,8 @@ class AlignmentConfig:
     # moved the pose (a strict "lower" refused a LiDAR-led 0.14 m correction of validation 07's frame 86 for a 1 %
     # rise, the images there pulling forward)
     geometry_truncation: float = 0.5  # m: range residuals are truncated here (and empty pixels count this)
-    geometry_points: int = 8000  # frame-i points of the LiDAR terms (a fixed random subset of the whole scan)
+    geometry_points: int = 8000  # frame-i points of each LiDAR term (a fixed random subset of the whole scan or,
+    # for symmetric normals' point-to-plane term, of its range image)
     seed: int = 0  # of the point subsets (deterministic)
     occlusion_ratio: float | None = 0.15  # a point is hidden from a camera if it lies this much (relative) farther
     # than the nearest of that frame's own LiDAR points around its pixel; None: no occlusion test
@@ -118,6 +121,7 @@ def grid_normals(xyz: Tensor, step: tuple[int, int] = (1, 1), crease_ratio: floa
     """Normals of a range image `[H, W, 3]` (NaN where empty) from its neighbours `step` = (rows, columns) away:
     the cross product of the azimuth difference (columns wrap) and the beam difference (rows do not). NaN at the top
     and bottom and across depth jumps, where a neighbour lies farther than 0.1·range + 0.5 m from the pixel's point.
+    With `crease_ratio`, also NaN where the beam neighbours' distances differ by more than that factor (a crease).
     Why the step: with 2 cm of range noise, neighbours 0.2° apart give normals tilted by several degrees, and those
     tilts pin the pose along directions the scene does not constrain (a tunnel's or a highway's length)."""
     sh, sw = step
@@ -213,7 +217,8 @@ class DirectAligner:
         return AlignFrame(p, pyramid, xyz.view(-1, 3), normals.view(-1, 3), xyz.norm(dim=-1).view(-1), zbuf)
 
     def _buffer_pixels(self, X: Tensor, hw: tuple[int, int]) -> tuple[Tensor, Tensor, Tensor]:
-        """Points `[n, 3]` (LiDAR) -> (row-major pixel `[n]` of the occlusion level, camera depth `[n]`, in view `[n]`)."""
+        """Points `[n, 3]` (LiDAR) -> (row-major pixel `[n]` at the occlusion level, camera depth `[n]`, in view
+        `[n]`)."""
         uv, depth, _ = project_to_image(X, self.P[self.config.occlusion_level], self.Tr)
         u, v = uv.round().long().unbind(-1)
         ok = (depth > self.config.min_depth) & (u >= 0) & (u < hw[1]) & (v >= 0) & (v < hw[0])
@@ -374,8 +379,9 @@ class DirectAligner:
         """Points q of frame i moved by Tk, paired by projective association with frame i−1's range image:
         (moved points `[m, 3]`, normals `[m, 3]`, residuals n · (X − y) `[m]` in units of the Huber threshold).
         With q's own normals qn, n is the mean of both normals (Rusinkiewicz's symmetric objective, its Jacobian
-        taken with n fixed): on a curved surface X and y lie on either side of one pair's tangent planes, and the
-        target's alone left a systematic pitch of 4 mdeg a frame at the true pose (simulated suburban)."""
+        taken with n fixed): on a curved surface X and y lie on either side of one pair's tangent planes. On a
+        simulated suburban drive from the true pose, the target's normals alone left 2.1 mdeg of pitch a frame,
+        both 1.05 (with the crease check on in both)."""
         cfg = self.config
         X = _moved(Tk, q)  # [m, 3]
         pix = self._pixel(X)
