@@ -84,6 +84,25 @@ def test_alignment_moving_too_far_is_refused(tunnel):
     assert np.array_equal(_refine(frames, start, AlignmentConfig(max_translation=0.2)), start)
 
 
+def test_a_second_start_at_the_previous_motion_rescues_a_network_far_off(tunnel):
+    """The network says the car nearly stopped (1.5 m short, 0.18 m of motion): from there the alignment fails and
+    is refused; started also from the previous frame's motion (5 cm and 0.1° off here), it comes back."""
+    frames, T_true = tunnel
+    start = _perturbed(T_true, np.array([-1.5, 0.0, 0.0]), 0.0)
+    previous = _perturbed(T_true, np.array([0.05, 0.0, 0.0]), 0.1)
+    (scan0, img0), (scan1, img1) = frames
+    al = DirectAligner(kitti_calib())
+    cur, prev = al.frame(scan1, img1), al.frame(scan0, img0)
+    assert np.array_equal(al.refine(start, cur, prev), start)
+    t_err, r_err = _errors(al.refine(start, cur, prev, prior=previous), T_true)
+    assert t_err < 0.03 and r_err < 0.05, (t_err, r_err)
+    # the move limits bound the correction of the network's T, whichever the start
+    limited = DirectAligner(kitti_calib(), AlignmentConfig(max_translation=0.2))
+    assert np.array_equal(limited.refine(start, cur, prev, prior=previous), start)
+    # a prior within `prior_gap` (0.1 m) of the network's T is no second start
+    assert np.array_equal(al.refine(T_true, cur, prev, prior=previous), al.refine(T_true, cur, prev))
+
+
 def test_real_kitti_frames_converge_to_one_pose_near_the_oxts_motion(shared_data):
     """Real KITTI raw: the scans are not motion-compensated and OXTS is not exact, so the check is that the
     alignment started 0.3 m off lands where the one started at the OXTS motion lands, within 0.12 m of OXTS."""

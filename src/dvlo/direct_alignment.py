@@ -27,9 +27,12 @@ does not show there, and those residuals pull the pose along the motion (simulat
 forward bias of 7.7 mm a frame; none with the simulator's true visibility, 0.2 mm with this test).
 
 The result is kept only if it raises the photometric cost by at most `photometric_tolerance`, moves less than the
-limits, and does not raise the LiDAR range residual by more than `geometry_tolerance`: a large moving vehicle near
-the camera can pull the image term onto itself (validation 07, images only: 0.4-1.2 m off where the network was
-within 0.1 m; the range residual rose by 0.07-0.15 m there, and moved by under 0.003 m on good alignments).
+limits from the network's pose, and does not raise the LiDAR range residual by more than `geometry_tolerance`: a
+large moving vehicle near the camera can pull the image term onto itself (validation 07, images only: 0.4-1.2 m off
+where the network was within 0.1 m; the range residual rose by 0.07-0.15 m there, and moved by under 0.003 m on
+good alignments). With `constant_velocity_start`, `Odometry` also hands in the previous frame's motion as a second
+start, and of the kept results the one with the lower photometric cost wins: the network can be a metre off on a
+highway, beyond the alignment's reach.
 """
 
 from __future__ import annotations
@@ -64,7 +67,8 @@ class AlignmentConfig:
     max_translation: float = 3.0  # m: a refinement moving the translation further than this is refused
     max_rotation_deg: float = 3.0  # ... and the rotation further than this
     geometry_weight: float = 10.0  # weight of the LiDAR point-to-plane term beside the images; 0: images only
-    geometry_huber: float = 0.1  # m, Huber threshold of the point-to-plane residual
+    geometry_huber: float = 0.05  # m, Huber threshold of the point-to-plane residual (0.1 until the second start
+    # below: validation mean t_rel 0.22 with 0.1, 0.14 % with 0.05; without that start 0.05 lost the highway)
     max_pair_distance: float = 1.0  # m: farther point pairs of the point-to-plane term are not pairs
     normal_step: tuple[int, int] = (1, 1)  # (rows, columns) to the neighbours that give a range pixel's normal
     normal_crease_ratio: float | None = 3.0  # no normal where the beam above lies this many times farther than
@@ -77,6 +81,10 @@ class AlignmentConfig:
     # "measured": its Gauss-Newton curvature along the motion scaled down to the cost's measured curvature there
     curvature_step: float = 0.3  # m: the step of that measurement (second difference of the cost)
     geometry_tolerance: float | None = 0.01  # m: how much the LiDAR range residual may rise; None: no check
+    constant_velocity_start: bool = True  # `Odometry` also starts from the previous frame's motion, where the
+    # network's T lies farther than `prior_gap` from it (on a highway the network can be a metre off, outside the
+    # alignment's reach; validation 25: t_rel 0.67 → 0.09 %)
+    prior_gap: float = 0.1  # m
     photometric_tolerance: float = 0.05  # how much (relative) the photometric cost may rise where the LiDAR term
     # moved the pose (a strict "lower" refused a LiDAR-led 0.14 m correction of validation 07's frame 86 for a 1 %
     # rise, the images there pulling forward)
@@ -240,8 +248,11 @@ class DirectAligner:
         nearest = frame.depth_buffer.view(-1).index_select(0, pix)
         return ~ok | (depth <= nearest * (1.0 + self.config.occlusion_ratio))
 
-    def refine(self, T: np.ndarray, cur: AlignFrame, prev: AlignFrame) -> np.ndarray:
-        """T `[4, 4]` (frame i -> i−1, LiDAR) -> the refined T; the input T where the alignment is refused."""
+    def refine(self, T: np.ndarray, cur: AlignFrame, prev: AlignFrame, prior: np.ndarray | None = None
+               ) -> np.ndarray:
+        """T `[4, 4]` (frame i -> i−1, LiDAR) -> the refined T; the input T where the alignment is refused.
+        `prior` `[4, 4]`: a second start (`Odometry` passes the previous frame's motion with
+        `constant_velocity_start`); of the accepted results the one with the lower photometric cost is kept."""
         cfg = self.config
         if cur.pyramid is None or prev.pyramid is None:
             return T
@@ -257,7 +268,32 @@ class DirectAligner:
         q = _subset(cur.scan, cfg.geometry_points, cfg.seed + 1)  # [m, 3] the LiDAR points, all around
         x, xn = self._plane_points(cur)  # [m', 3] those of the point-to-plane term, their normals [m', 3] or None
 
-        T0 = torch.as_tensor(T, dtype=torch.float64)  # poses stay float64; `_moved` applies them in float32
+        accepted = []  # (Tk, a, b) of each start whose result is kept
+        T_net = torch.as_tensor(T, dtype=torch.float64)  # poses stay float64; `_moved` applies them in float32
+        for start in self._starts(T, prior):
+            T0 = torch.as_tensor(start, dtype=torch.float64)
+            Tk, a, b = self._solve(T0, p, x, xn, cur, prev)
+            if self._accept(T0, Tk, a, b, p, q, cur, prev, T_net):
+                accepted.append((Tk, a, b))
+        if not accepted:
+            self.refused += 1
+            return T
+        if len(accepted) > 1:  # compared over the points frame i−1's camera sees from every result
+            seen = torch.stack([self.visible(_moved(Tk, p), prev) for Tk, _, _ in accepted]).all(0)
+            accepted.sort(key=lambda r: self._cost(r[0], r[1], r[2], p[seen], cur, prev))
+        return accepted[0][0].numpy()
+
+    def _starts(self, T: np.ndarray, prior: np.ndarray | None) -> list[np.ndarray]:
+        """Where Gauss-Newton starts: the network's T and, if given and farther than `prior_gap` from it, `prior`
+        (the caller's guess, e.g. the previous frame's motion)."""
+        if prior is None or np.linalg.norm(prior[:3, 3] - T[:3, 3]) <= self.config.prior_gap:
+            return [T]
+        return [T, prior]
+
+    def _solve(self, T0: Tensor, p: Tensor, x: Tensor, xn: Tensor | None, cur: AlignFrame, prev: AlignFrame
+               ) -> tuple[Tensor, float, float]:
+        """Gauss-Newton from T0, coarse to fine -> (Tk `[4, 4]` float64, exposure gain a, offset b)."""
+        cfg = self.config
         keep = self._along_motion(T0, x, xn, prev) if cfg.geometry_weight > 0 else None  # [6, 6]
         Tk, a, b = T0.clone(), 1.0, 0.0
         for level in range(cfg.levels - 1, cfg.finest_level - 1, -1):  # coarse to fine
@@ -281,10 +317,7 @@ class DirectAligner:
                 Tk, a, b = inc @ Tk, a + float(delta[6]), b + float(delta[7])
                 if float(delta[3:6].norm()) < cfg.converged:
                     break
-        if self._accept(T0, Tk, a, b, p, q, cur, prev):
-            return Tk.numpy()
-        self.refused += 1
-        return T
+        return Tk, a, b
 
     def _pixel(self, X: Tensor) -> Tensor:
         """Row-major range-image pixel `[m]` of each point `[m, 3]`."""
@@ -330,16 +363,18 @@ class DirectAligner:
         keep[3:, 3:] -= (1.0 - math.sqrt(kappa)) * torch.outer(d, d)
         return keep
 
-    def _accept(self, T0, Tk, a, b, p, q, cur: AlignFrame, prev: AlignFrame) -> bool:
-        """The alignment is kept if it does not raise the photometric cost by more than `photometric_tolerance`
-        (relative; strictly lower with images only), stays within the move limits and, with the check on, does not
+    def _accept(self, T0, Tk, a, b, p, q, cur: AlignFrame, prev: AlignFrame, T_net) -> bool:
+        """The alignment from T0 is kept if it does not raise the photometric cost by more than
+        `photometric_tolerance` (relative; strictly lower with images only), lies within the move limits of the
+        network's T_net (they bound the correction, whichever the start: validation 25's frame 74, a 3.4° kink,
+        was refused from the previous motion though it landed 4 mm from the truth) and, with the check on, does not
         raise the LiDAR range residual by more than `geometry_tolerance`."""
         cfg = self.config
         p = p[self.visible(_moved(T0, p), prev) & self.visible(_moved(Tk, p), prev)]  # the same points for both
         rise = 1.0 + (cfg.photometric_tolerance if cfg.geometry_weight > 0 else 0.0)
         if not self._cost(Tk, a, b, p, cur, prev) < rise * self._cost(T0, 1.0, 0.0, p, cur, prev):
             return False
-        dT = torch.linalg.inv(T0) @ Tk
+        dT = torch.linalg.inv(T_net) @ Tk
         if dT[:3, 3].norm() > cfg.max_translation:
             return False
         if torch.rad2deg(rotation_angle(dT[None, :3, :3]))[0] > cfg.max_rotation_deg:

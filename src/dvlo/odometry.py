@@ -55,6 +55,7 @@ class Odometry:
         self.aligner = None if alignment is None else DirectAligner(calib, alignment)
         self._prev: list[PointLevel] | None = None
         self._prev_align: AlignFrame | None = None
+        self._last_motion: np.ndarray | None = None  # the last step's T (frame i−1 -> i−2), the alignment's prior
         self._poses: list[np.ndarray] = []
 
     @classmethod
@@ -81,7 +82,7 @@ class Odometry:
 
     def reset(self) -> None:
         """Start a new trajectory: the next step returns the identity again."""
-        self._prev, self._prev_align, self._poses = None, None, []
+        self._prev, self._prev_align, self._last_motion, self._poses = None, None, None, []
 
     def step(self, scan: np.ndarray, image: np.ndarray | None = None) -> np.ndarray:
         """One frame -> its 4×4 float64 pose in the first frame (identity on the first call)."""
@@ -96,7 +97,9 @@ class Odometry:
                 T = self.model.estimate(feat, self._prev, self.finest_level).matrix[0].double().cpu().numpy()
         align = None if self.aligner is None else self.aligner.frame(scan, image)
         if T is not None and align is not None:
-            T = self.aligner.refine(T, align, self._prev_align)
+            prior = self._last_motion if self.aligner.config.constant_velocity_start else None
+            T = self.aligner.refine(T, align, self._prev_align, prior)
+        self._last_motion = T
         pose = np.eye(4) if T is None else self._poses[-1] @ T
         self._prev, self._prev_align = feat, align
         self._poses.append(pose)
