@@ -82,8 +82,8 @@ class AlignmentConfig:
     curvature_step: float = 0.3  # m: the step of that measurement (second difference of the cost)
     geometry_tolerance: float | None = 0.01  # m: how much the LiDAR range residual may rise; None: no check
     constant_velocity_start: bool = True  # `Odometry` also starts from the previous frame's motion, where the
-    # network's T lies farther than `prior_gap` from it (on a highway the network can be a metre off, outside the
-    # alignment's reach; validation 25: t_rel 0.67 → 0.09 %)
+    # alignment from the network's T ends farther than `prior_gap` from it (on a highway the network can be a metre
+    # off, outside the alignment's reach; validation 25: t_rel 0.67 → 0.09 %)
     prior_gap: float = 0.1  # m
     photometric_tolerance: float = 0.05  # how much (relative) the photometric cost may rise where the LiDAR term
     # moved the pose (a strict "lower" refused a LiDAR-led 0.14 m correction of validation 07's frame 86 for a 1 %
@@ -251,8 +251,9 @@ class DirectAligner:
     def refine(self, T: np.ndarray, cur: AlignFrame, prev: AlignFrame, prior: np.ndarray | None = None
                ) -> np.ndarray:
         """T `[4, 4]` (frame i -> i−1, LiDAR) -> the refined T; the input T where the alignment is refused.
-        `prior` `[4, 4]`: a second start (`Odometry` passes the previous frame's motion with
-        `constant_velocity_start`); of the accepted results the one with the lower photometric cost is kept."""
+        `prior` `[4, 4]`: a second start where the alignment from T ends farther than `prior_gap` from it
+        (`Odometry` passes the previous frame's motion with `constant_velocity_start`); of the accepted results the
+        one with the lower photometric cost is kept."""
         cfg = self.config
         if cur.pyramid is None or prev.pyramid is None:
             return T
@@ -268,13 +269,13 @@ class DirectAligner:
         q = _subset(cur.scan, cfg.geometry_points, cfg.seed + 1)  # [m, 3] the LiDAR points, all around
         x, xn = self._plane_points(cur)  # [m', 3] those of the point-to-plane term, their normals [m', 3] or None
 
-        accepted = []  # (Tk, a, b) of each start whose result is kept
         T_net = torch.as_tensor(T, dtype=torch.float64)  # poses stay float64; `_moved` applies them in float32
-        for start in self._starts(T, prior):
-            T0 = torch.as_tensor(start, dtype=torch.float64)
-            Tk, a, b = self._solve(T0, p, x, xn, cur, prev)
-            if self._accept(T0, Tk, a, b, p, q, cur, prev, T_net):
-                accepted.append((Tk, a, b))
+        accepted = self._kept(T_net, T_net, p, q, x, xn, cur, prev)  # [(Tk, a, b)] of the results kept
+        if prior is not None:
+            reached = accepted[0][0] if accepted else T_net  # where the network's start ended
+            T_prior = torch.as_tensor(prior, dtype=torch.float64)
+            if float((T_prior[:3, 3] - reached[:3, 3]).norm()) > cfg.prior_gap:  # the prior is another guess
+                accepted += self._kept(T_prior, T_net, p, q, x, xn, cur, prev)
         if not accepted:
             self.refused += 1
             return T
@@ -283,12 +284,10 @@ class DirectAligner:
             accepted.sort(key=lambda r: self._cost(r[0], r[1], r[2], p[seen], cur, prev))
         return accepted[0][0].numpy()
 
-    def _starts(self, T: np.ndarray, prior: np.ndarray | None) -> list[np.ndarray]:
-        """Where Gauss-Newton starts: the network's T and, if given and farther than `prior_gap` from it, `prior`
-        (the caller's guess, e.g. the previous frame's motion)."""
-        if prior is None or np.linalg.norm(prior[:3, 3] - T[:3, 3]) <= self.config.prior_gap:
-            return [T]
-        return [T, prior]
+    def _kept(self, T0, T_net, p, q, x, xn, cur: AlignFrame, prev: AlignFrame) -> list[tuple[Tensor, float, float]]:
+        """Gauss-Newton from T0: [(Tk, a, b)] if the acceptance keeps its result, else []."""
+        Tk, a, b = self._solve(T0, p, x, xn, cur, prev)
+        return [(Tk, a, b)] if self._accept(T0, Tk, a, b, p, q, cur, prev, T_net) else []
 
     def _solve(self, T0: Tensor, p: Tensor, x: Tensor, xn: Tensor | None, cur: AlignFrame, prev: AlignFrame
                ) -> tuple[Tensor, float, float]:
