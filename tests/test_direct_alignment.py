@@ -99,7 +99,7 @@ def test_a_second_start_at_the_previous_motion_rescues_a_network_far_off(tunnel)
     # the move limits bound the correction of the network's T, whichever the start
     limited = DirectAligner(kitti_calib(), AlignmentConfig(max_translation=0.2))
     assert np.array_equal(limited.refine(start, cur, prev, prior=previous), start)
-    # a prior within `prior_gap` (0.1 m) of the network's T is no second start
+    # a prior within `prior_gap` (0.1 m) of where the alignment from the network's T ends is no second start
     assert np.array_equal(al.refine(T_true, cur, prev, prior=previous), al.refine(T_true, cur, prev))
 
 
