@@ -110,23 +110,89 @@ def _randomise_batch_norms(module) -> None:
             bn.bias.normal_()
 
 
-@pytest.mark.parametrize("training", [True, False])
-def test_shared_mlp_context_equals_concatenation(training):
-    """The per-centre context path (used by the cost volume) is the MLP of the explicit concatenation."""
+def test_shared_mlp_eval_folds_batch_norm():
+    """The folded-BN eval path (grids and channels-last rows) equals conv + BN + ReLU done the textbook way."""
     from dvlo.model.set_conv import SharedMLP
 
     torch.manual_seed(0)
-    mlp = SharedMLP(5 + 3, (16, 8)).train(training)
+    mlp = SharedMLP(8, (16, 8)).eval()
     _randomise_batch_norms(mlp)
-    x = torch.randn(2, 5, 4, 7)  # [B, C, K, L]
-    ctx = torch.randn(2, 3, 7)  # [B, Cc, L]
-    explicit = mlp(torch.cat((x, ctx[:, :, None].expand(2, 3, 4, 7)), 1))
-    assert torch.allclose(mlp(x, context=ctx), explicit, atol=1e-5)
-    if not training:  # and the folded-BN eval path equals conv + BN + ReLU done the textbook way
-        ref = torch.cat((x, ctx[:, :, None].expand(2, 3, 4, 7)), 1)
-        for conv, bn in zip(mlp.convs, mlp.norms):
-            ref = torch.relu(bn(conv(ref)))
-        assert torch.allclose(explicit, ref, atol=1e-5)
+    x = torch.randn(2, 8, 4, 7)  # [B, C, K, L]
+    ref = x
+    for conv, bn in zip(mlp.convs, mlp.norms):
+        ref = torch.relu(bn(conv(ref)))
+    with torch.no_grad():
+        assert torch.allclose(mlp(x), ref, atol=1e-5)
+        rows = mlp.rows(x.permute(0, 2, 3, 1).reshape(-1, 8))  # [B·K·L, D]
+        assert torch.allclose(rows, ref.permute(0, 2, 3, 1).reshape(-1, 8), atol=1e-5)
+
+
+def _literal_cost_volume(net, f1, f2):
+    """The cost volume as its formulas read (module docstring): the 10-d geometry and every MLP's input built per
+    slot and concatenated, channel-first, with the module's own neighbour search and layers."""
+    from dvlo.model.neighbors import gather_points, select_knn, select_random_k, window_candidates, window_table
+
+    B, C1, H, W = f1.feat.shape
+    L = H * W
+    p, v1 = f1.xyz.reshape(B, 3, L), f1.valid.reshape(B, L)
+
+    def geometry(q):  # [B, 3, K, L] -> [B, 10, K, L]
+        pk = p[:, :, None].expand_as(q)
+        return torch.cat((pk, q, q - pk, (q - pk).square().sum(1, keepdim=True).clamp_min(1e-12).sqrt()), 1)
+
+    def softmax(logits, ok):
+        w = logits.masked_fill(~ok[:, None], torch.finfo(logits.dtype).min).softmax(2)
+        return w * ok[:, None]
+
+    win = window_candidates(f2.xyz.reshape(B, 3, L), f2.valid.reshape(B, L), p,
+                            window_table((H, W), (H, W), net.window))
+    idx, ok = select_knn(win, net.k)
+    ok = ok & v1[:, None]
+    K = idx.shape[1]
+    nbr = gather_points(torch.cat((f2.xyz.reshape(B, 3, L), f2.feat.reshape(B, -1, L)), 1), idx)
+    geo = geometry(nbr[:, :3])
+    f1_k = f1.feat.reshape(B, C1, 1, L).expand(B, C1, K, L)
+    h = net.h_mlp(torch.cat((geo, nbr[:, 3:], f1_k), 1))  # [geo, f2_q, f1_p]
+    e = (softmax(net.attn1(torch.cat((net.geo1(geo), h), 1)), ok) * h).sum(2) * v1[:, None]  # [B, 64, L]
+    win2 = window_candidates(p, v1, p, window_table((H, W), (H, W), net.stage2_window), net.stage2_radius)
+    idx2, ok2 = select_random_k(win2, net.stage2_k, net.training, net.seed)
+    ok2 = ok2 & v1[:, None]
+    nbr2 = gather_points(torch.cat((p, e), 1), idx2)
+    f1_k2 = f1.feat.reshape(B, C1, 1, L).expand(B, C1, idx2.shape[1], L)
+    logits = net.attn2(torch.cat((net.geo2(geometry(nbr2[:, :3])), nbr2[:, 3:], f1_k2), 1))  # [FC, e_nbr, f1_p]
+    return (softmax(logits, ok2) * nbr2[:, 3:]).sum(2).view(B, -1, H, W)
+
+
+@pytest.mark.parametrize("training", [True, False])
+def test_cost_volume_equals_its_formulas(training):
+    """The cost volume's factored first layers (a product per point and per centre, gathered per slot) and its
+    channels-last slots give the literal formulas' outputs and gradients; in training BatchNorm included (its
+    statistics see every slot's full product), in eval with BN folded and only the valid centres computed."""
+    from dvlo.model.cost_volume import AttentiveCostVolume
+    from dvlo.model.set_conv import PointLevel
+
+    torch.manual_seed(0)
+
+    def level(c):
+        valid = torch.rand(2, 4, 10) > 0.35  # [B, H, W]
+        valid[1, :2] = False
+        xyz = torch.randn(2, 3, 4, 10) * 5 * valid[:, None]
+        return PointLevel(xyz, valid, torch.randn(2, c, 4, 10) * valid[:, None])
+
+    net = AttentiveCostVolume(8, 6, (3, 7), 4, (16, 8, 8), (16, 8), stage2_radius=6.0).train(training)
+    _randomise_batch_norms(net)
+    f1, f2 = level(8), level(6)
+    torch.manual_seed(1)  # training draws the stage-2 random neighbours: the same draws for both
+    got = net(f1, f2)
+    torch.manual_seed(1)
+    want = _literal_cost_volume(net, f1, f2)
+    assert want.abs().sum() > 0
+    torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-4)
+    weights = torch.randn_like(want)
+    g_got = torch.autograd.grad((got * weights).sum(), list(net.parameters()))
+    g_want = torch.autograd.grad((want * weights).sum(), list(net.parameters()))
+    for a, b in zip(g_got, g_want):
+        torch.testing.assert_close(a, b, atol=1e-3, rtol=1e-3)
 
 
 @pytest.mark.parametrize("training", [True, False])

@@ -49,6 +49,13 @@ class Centres:
         return flat.view(D, self.B, self.L).transpose(0, 1).contiguous()  # [B, D, L]
 
 
+    def put_rows(self, y: Tensor) -> Tensor:
+        """Channels-last `[M, D]` -> `[B·L, D]`, zero at the centres left out."""
+        if self.rows is None:
+            return y
+        return y.new_zeros(self.B * self.L, y.shape[1]).index_copy_(0, self.rows, y)
+
+
 def flat_source(x: Tensor) -> Tensor:
     """Source points `[B, C, N]` -> `[1, C, B·N]`, the batch items side by side (for `Centres.take_index`)."""
     B, C, N = x.shape

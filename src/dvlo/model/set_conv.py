@@ -35,25 +35,13 @@ class SharedMLP(nn.Module):
         self.norms = nn.ModuleList(nn.BatchNorm2d(b) for b in widths)
         self.out_ch = widths[-1]
 
-    def forward(self, x: Tensor, context: Tensor | None = None) -> Tensor:
-        """`x` `[B, C, *spatial]`; optional `context` `[B, Cc, L]`, one vector per centre for inputs `[B, C, K, L]`.
-
-        With a context the first layer sees [x, context broadcast over K], computed as W_x·x + (W_c·context) so the
-        per-centre part is multiplied once per centre instead of once per neighbour, and never copied K times.
-        """
+    def forward(self, x: Tensor) -> Tensor:
+        """`x` `[B, C, *spatial]` -> `[B, D, *spatial]`."""
         B, C, *spatial = x.shape
         h = x.flatten(2)  # [B, C, N] (flatten, not reshape(B, C, -1): N may be 0, no centre valid)
         for i in range(len(self.convs)):
             w, shift = self._layer_weights(i)
-            if i == 0 and context is not None:
-                h = channel_matmul(w[:, :C], h)  # [B, D, K·L]
-                per_centre = channel_matmul(w[:, C:], context)  # [B, D, L]
-                if shift is not None:  # eval: the folded shift joins the per-centre term (one pass over h, not two)
-                    per_centre = per_centre + shift[:, None]
-                h.view(B, h.shape[1], *spatial).add_(per_centre[:, :, None])  # in place: mm saves no output
-                h = self._norm_relu(i, h, None) if shift is None else h.relu_()
-            else:
-                h = self._norm_relu(i, channel_matmul(w, h), shift)  # [B, D, N]
+            h = self._norm_relu(i, channel_matmul(w, h), shift)  # [B, D, N]
         return h.view(B, self.out_ch, *spatial)
 
     def pooled(self, src: Tensor, index: Tensor, ok: Tensor, centre: Tensor | None = None) -> Tensor:
@@ -89,15 +77,38 @@ class SharedMLP(nn.Module):
         else:  # empty slots only need to stay out of the max (below); the folded shift joins the centre term
             b = shift if per_centre is None else shift - per_centre  # [D] or [B, 1, L, D]
             h = (h.add_(b) if inplace else h + b).view(B * K * L, D).relu_()
-        for i in range(1, len(self.convs)):  # [B·K·L, D_i]
-            w, shift = self._layer_weights(i)
-            if self.training:
-                h = self._norm_relu(i, torch.matmul(h, w.t()), None)
-            else:
-                h = torch.addmm(shift, h, w.t()).relu_()  # the shift added inside the matmul, not in a pass
-        h = h.view(B, K, L, self.out_ch)
+        h = self.rows(h, start=1).view(B, K, L, self.out_ch)
         h = h.mul_(m) if inplace else h * m  # ReLU output ≥ 0: zeroing the empty slots excludes them from the max
         return max_of_relu(h, 1).transpose(1, 2).contiguous()  # [B, D, L]
+
+    def rows(self, h: Tensor, start: int = 0) -> Tensor:
+        """Layers `start`.. on channels-last rows `[N, C]` -> `[N, D]`.
+
+        Channels-last, because the slot MLPs are matrix products with many rows: on the AMD EPYC host (MKL, one
+        thread) `[N, C] @ [C, D]` ran at 46-66 GFLOP/s where the channel-first `[D, C] @ [C, N]` of the same size
+        ran at 31-41 (N = 13710 slots, C, D = 64 or 128).
+        """
+        for i in range(start, len(self.convs)):
+            w, shift = self._layer_weights(i)
+            if self.training:
+                h = self._norm_relu(i, torch.mm(h, w.t()), None)
+            else:
+                h = torch.addmm(shift, h, w.t()).relu_()  # the shift added inside the matmul, not in a pass
+        return h
+
+    def first_layer(self, widths: tuple[int, ...]) -> tuple[tuple[Tensor, ...], Tensor | None]:
+        """The first layer's matrix split into the column blocks of the input parts `widths`, for a caller that
+        multiplies each part where it is cheapest (once per point, once per centre) and adds them up. With the
+        shift (eval: BN folded, None in training) and `activate(0, ·)` that is the layer."""
+        w, shift = self._layer_weights(0)
+        return w.split(widths, 1), shift
+
+    def activate(self, i: int, z: Tensor) -> Tensor:
+        """BN + ReLU of layer i on its product z `[N, D]` (channels-last); in eval z must include the folded
+        shift. In place where autograd allows."""
+        if self.training:
+            return self._norm_relu(i, z, None)
+        return z.relu_() if not torch.is_grad_enabled() else z.relu()
 
     def _layer_weights(self, i: int) -> tuple[Tensor, Tensor | None]:
         """Layer i's 1×1 conv as a matrix `[D, C]`, BN folded in eval (W' = γ/σ·W), and the folded shift b'."""
