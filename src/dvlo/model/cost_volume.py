@@ -116,19 +116,18 @@ class AttentiveCostVolume(nn.Module):
         gp, gq, gn = split_geometry(g_geo)
         Dh = h_geo.shape[0]
         # One product per f2 point, [q, f2_q] -> h's and FC(geo)'s terms (FC(geo) has none on f2_q) ...
-        q_rows = point_rows(f2.xyz.reshape(B, 3, L))  # [B·L, 3]
-        at_f2 = torch.cat((q_rows, point_rows(f2.feat.reshape(B, C2, L))), 1)  # [B·L, 3 + C2]
+        at_f2 = point_rows(torch.cat((f2.xyz.reshape(B, 3, L), f2.feat.reshape(B, C2, L)), 1))  # [B·L, 3 + C2]
         on_point = torch.cat((torch.cat((hq, h_f2), 1), F.pad(gq, (0, C2))))  # [Dh + 64, 3 + C2]
-        src = torch.cat((q_rows, at_f2 @ on_point.t()), 1)  # [B·L, 3 + Dh + 64]
         # ... one per centre, [p, f1_p] (FC(geo) has none on f1_p) ...
         on_centre = torch.cat((torch.cat((hp, h_f1), 1), F.pad(gp, (0, C1))))  # [Dh + 64, 3 + C1]
         per_centre = torch.cat((p, f1_p), 1) @ on_centre.t()  # [M, Dh + 64]
         if h_shift is not None:  # eval: the folded BN shift joins the per-centre term
             per_centre += torch.cat((h_shift, g_shift))
-        # ... gathered per slot, plus the one per-slot term, w_n·|q − p|.
-        slots = src.index_select(0, nbr)  # [K·M, 3 + Dh + 64]
-        z = slots[:, 3:].view(K, M, -1) + per_centre  # [K, M, Dh + 64]
-        z = z.view(K * M, -1).addcmul_(distance(slots[:, :3].view(K, M, 3), p), torch.cat((hn, gn)))
+        # ... gathered per slot, plus the one per-slot term, w_n·|q − p|. (In place: index_select's backward
+        # needs only the index.)
+        z = (at_f2 @ on_point.t()).index_select(0, nbr)  # [K·M, Dh + 64]
+        z.view(K, M, -1).add_(per_centre)
+        z.addcmul_(distance(at_f2[:, :3].index_select(0, nbr).view(K, M, 3), p), torch.cat((hn, gn)))
         h = self.h_mlp.rows(self.h_mlp.activate(0, z[:, :Dh]), start=1)  # [K·M, 64]
         fc_geo = self.geo1.activate(0, z[:, Dh:])  # [K·M, 64]
         w = masked_softmax(self.attn1.rows(torch.cat((fc_geo, h), 1)).view(K, M, -1), ok)  # [K, M, 64]
@@ -145,20 +144,19 @@ class AttentiveCostVolume(nn.Module):
         (g2_geo,), g2_shift = self.geo2.first_layer((10,))
         g2p, g2q, g2n = split_geometry(g2_geo)
         E = self.out_ch
-        # Per f1 point: [q, e_q] and their terms in FC(geo) and in attn2's first layer, gathered per slot.
+        # Per f1 point: q, e_q and their terms in FC(geo) and in attn2's first layer, gathered per slot.
         e_rows = centres.put_rows(e)  # [B·L, 64], zero at invalid pixels
         q1_rows = point_rows(p1)  # [B·L, 3]
-        src2 = torch.cat((q1_rows, e_rows, q1_rows @ g2q.t(), e_rows @ a_e.t()), 1)  # [B·L, 3 + 64 + 64 + Da]
-        slots2 = src2.index_select(0, nbr2)  # [K2·M, 3 + 64 + 64 + Da]
-        e_nbr = slots2[:, 3:3 + E]  # [K2·M, 64]
-        Dg = g2q.shape[0]
+        e_nbr = e_rows.index_select(0, nbr2).view(K2, M, E)  # [K2, M, 64]
         geo_centre = p @ g2p.t() if g2_shift is None else torch.addmm(g2_shift, p, g2p.t())  # [M, 64]
-        zg = (slots2[:, 3 + E:3 + E + Dg].view(K2, M, Dg) + geo_centre).view(K2 * M, Dg)
-        fc_geo2 = self.geo2.activate(0, zg.addcmul_(distance(slots2[:, :3].view(K2, M, 3), p), g2n))  # [K2·M, 64]
+        zg = (q1_rows @ g2q.t()).index_select(0, nbr2)  # [K2·M, 64]
+        zg.view(K2, M, -1).add_(geo_centre)
+        fc_geo2 = self.geo2.activate(0, zg.addcmul_(distance(q1_rows.index_select(0, nbr2).view(K2, M, 3), p), g2n))
         a_centre = f1_p @ a_f1.t() if a_shift is None else torch.addmm(a_shift, f1_p, a_f1.t())  # [M, Da]
-        za = torch.addmm(slots2[:, 3 + E + Dg:], fc_geo2, a_geo.t()).view(K2, M, -1) + a_centre  # [K2, M, Da]
-        logits = self.attn2.rows(self.attn2.activate(0, za.view(K2 * M, -1)), start=1)  # [K2·M, 64]
-        out = (masked_softmax(logits.view(K2, M, -1), ok2) * e_nbr.view(K2, M, E)).sum(0)  # [M, 64]
+        za = (e_rows @ a_e.t()).index_select(0, nbr2)  # [K2·M, Da]: attn2's term on e_nbr
+        za.view(K2, M, -1).add_(a_centre)
+        logits = self.attn2.rows(self.attn2.activate(0, za.addmm_(fc_geo2, a_geo.t())), start=1)  # [K2·M, 64]
+        out = (masked_softmax(logits.view(K2, M, -1), ok2) * e_nbr).sum(0)  # [M, 64]
         return centres.put(out.t()[None]).view(B, E, H, W)
 
 
