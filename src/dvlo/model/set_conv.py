@@ -106,8 +106,8 @@ class SharedMLP(nn.Module):
     def activate(self, i: int, z: Tensor) -> Tensor:
         """BN + ReLU of layer i on its product z `[N, D]` (channels-last); in eval z must include the folded
         shift. In place where autograd allows."""
-        if self.training:
-            return self._norm_relu(i, z, None)
+        if self.training:  # z may be a column block of a wider product: BN on a strided [N, D] is 3× slower
+            return self._norm_relu(i, z.contiguous(), None)
         return z.relu_() if not torch.is_grad_enabled() else z.relu()
 
     def _layer_weights(self, i: int) -> tuple[Tensor, Tensor | None]:
