@@ -20,6 +20,7 @@ from dvlo.geometry import (
     gather_to_grid,
     invert_qt,
     matrix_to_quat,
+    project_planar,
     project_to_image,
     quat_conj,
     quat_inv,
@@ -27,6 +28,7 @@ from dvlo.geometry import (
     quat_normalize,
     quat_rotate,
     quat_to_matrix,
+    range_image,
     rotation_angle,
     se3_from_qt,
     se3_inverse,
@@ -199,6 +201,8 @@ def test_range_image_of_real_scan_fills_like_kitti(shared_data):
     assert 0.65 < fill < 0.8, fill
     grid_xyz = gather_to_grid(xyz, idx)  # [1, 3, 64, 1800]
     assert grid_xyz.shape == (1, 3, 64, 1800)
+    planar, planar_idx = range_image(xyz, xyz.norm(dim=-1) > 0, CylindricalGrid())  # its planar gather
+    assert torch.equal(planar_idx, idx) and torch.equal(planar, grid_xyz)
 
 
 def test_camera_projection_and_fusion_mask():
@@ -218,3 +222,10 @@ def test_camera_projection_and_fusion_mask():
     # Batched: per-sample image sizes.
     m2 = fusion_mask(uv[None].expand(2, -1, -1), depth[None].expand(2, -1), cam[None].expand(2, -1, -1), torch.tensor([[376, 1241], [100, 100]]), box=None)
     assert m2[1].tolist() == [False, False, False, False, False]
+    # The planar form (the network's inputs) gives the same projection, for a batch of two poses.
+    Tr2 = torch.stack((Tr, Tr @ torch.tensor([[1.0, 0, 0, 1], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=torch.float64)))
+    uv_p, depth_p, cam_p = project_planar(pts.mT[None].expand(2, 3, 5), P2[None].expand(2, 3, 4), Tr2)
+    for b in range(2):
+        want = project_to_image(pts, P2, Tr2[b])
+        for got, ref in zip((uv_p[b].mT, depth_p[b], cam_p[b].mT), want):
+            torch.testing.assert_close(got, ref)

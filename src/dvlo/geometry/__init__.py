@@ -8,6 +8,7 @@ from dvlo.geometry.projection import (
     cylindrical_pixels,
     fusion_mask,
     gather_to_grid,
+    project_planar,
     project_to_image,
     range_image,
 )
@@ -39,6 +40,7 @@ __all__ = [
     "gather_to_grid",
     "invert_qt",
     "matrix_to_quat",
+    "project_planar",
     "project_to_image",
     "qt_from_se3",
     "quat_conj",

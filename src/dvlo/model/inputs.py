@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 
 from dvlo.data.calib import Calib
-from dvlo.geometry import coordinates, fusion_mask, project_to_image, range_image
+from dvlo.geometry import coordinates, fusion_mask, project_planar, range_image
 from dvlo.geometry.se3 import se3_inverse, transform_points
 from dvlo.model.config import DVLOConfig
 
@@ -156,12 +156,16 @@ def range_image_inputs(frame: FrameBatch, config: DVLOConfig) -> GridInputs:
     xyz, index = range_image(frame.points, valid, config.grid)  # [B, 3, H, W], [B, H, W]
     grid_valid = index >= 0
     B, _, H, W = xyz.shape
-    # Pixel coordinates come from the unaugmented points (§7), so project the pixel's raw point.
-    raw_grid = raw.gather(1, index.clamp_min(0).view(B, H * W, 1).expand(B, H * W, 3))  # [B, HW, 3]
-    uv, depth, cam = project_to_image(raw_grid, frame.P2, frame.Tr)  # [B, HW, 2], [B, HW], [B, HW, 3]
-    fusable = fusion_mask(uv, depth, cam, frame.image_hw, config.box) & grid_valid.view(B, H * W)
-    uv = uv * fusable[..., None].to(uv.dtype)
-    return GridInputs(xyz, grid_valid, uv.view(B, H, W, 2), fusable.view(B, H, W))
+    # Pixel coordinates come from the unaugmented points (§7), so project the pixel's raw point (planar, as the
+    # grid is: `project_planar`). Empty pixels are projected too and dropped by grid_valid.
+    if frame.aug is None:
+        raw_grid = xyz.view(B, 3, H * W)  # [B, 3, HW]
+    else:
+        raw_grid = raw.movedim(-1, -2).gather(2, index.clamp_min(0).view(B, 1, H * W).expand(B, 3, H * W))
+    uv, depth, cam = project_planar(raw_grid, frame.P2, frame.Tr)  # [B, 2, HW], [B, HW], [B, 3, HW]
+    fusable = fusion_mask(uv.mT, depth, cam.mT, frame.image_hw, config.box) & grid_valid.view(B, H * W)
+    uv = (uv * fusable[:, None].to(uv.dtype)).mT  # [B, HW, 2]
+    return GridInputs(xyz, grid_valid, uv.reshape(B, H, W, 2), fusable.view(B, H, W))
 
 
 __all__ = ["FrameBatch", "GridInputs", "batch_frames", "normalise_image", "range_image_inputs"]
