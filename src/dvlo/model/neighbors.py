@@ -123,11 +123,19 @@ def _slot_order_cached(slots: int, seed: int, device: str) -> Tensor:
 
 @dataclass
 class Window:
-    """The candidate neighbours of L centres: source index `[B, S, L]` and eligibility `[B, S, L]`."""
+    """The candidate neighbours of L centres: source index `[B, S, L]`, squared distance and eligibility."""
 
     index: Tensor  # [1 or B, S, L] long flat source pixel (clamped: padded rows read pixel 0 and are not ok)
-    ok: Tensor  # [B, S, L] bool: slot inside the grid, source valid (and within the radius, when one is given)
     d2: Tensor  # [B, S, L] squared distance to the centre; every ineligible slot ranks after every eligible one
+    limit: float  # a slot is eligible (inside the grid, source valid, within the radius) iff its d² ≤ limit
+    _ok: Tensor | None = None
+
+    @property
+    def ok(self) -> Tensor:
+        """`[B, S, L]` bool eligibility, computed on first use (the exact kNN needs it only at its K picks)."""
+        if self._ok is None:
+            self._ok = self.d2 <= self.limit
+        return self._ok
 
 
 def gather_points(x: Tensor, index: Tensor) -> Tensor:
@@ -183,14 +191,18 @@ def window_candidates(
     grid = torch.where(src_valid[:, None], src_xyz, _FAR).view(B, 3, *table.src_hw)  # empty pixels far away
     slots = window_view(grid, table, _FAR)  # [B, 3, kh, kw, Ho, Wo]
     ctr = ctr_xyz.view(B, 3, 1, 1, *table.out_hw)
-    # Written into a contiguous [B, kh, kw, Ho, Wo] == [B, S, L] buffer: an elementwise op on the overlapping
-    # view would otherwise pick its output layout from the view's strides.
-    d2 = torch.sub(slots[:, 0], ctr[:, 0], out=src_xyz.new_empty(B, *slots.shape[2:])).square_()
-    d2 += (slots[:, 1] - ctr[:, 1]).square_()
-    d2 += (slots[:, 2] - ctr[:, 2]).square_()
-    d2 = d2.view(B, S, L)
-    ok = d2 <= (radius * radius if radius is not None else _ELIGIBLE_D2)
-    return Window(table.flat.view(1, S, L), ok, d2)
+    # Written into a contiguous [B, kh, kw, Ho, Wo] == [B, S, L] buffer (an elementwise op on the overlapping
+    # view would otherwise pick its output layout from the view's strides), one window row at a time through a
+    # row-sized buffer that stays in cache: 2.5 instead of 8.1 ms for the l0 refinement window (one thread).
+    d2 = src_xyz.new_empty(B, *slots.shape[2:])  # [B, kh, kw, Ho, Wo]
+    diff = src_xyz.new_empty(B, *slots.shape[3:])  # [B, kw, Ho, Wo]
+    for i in range(slots.shape[2]):
+        row = torch.sub(slots[:, 0, i], ctr[:, 0, 0], out=d2[:, i]).square_()
+        for axis in (1, 2):
+            torch.sub(slots[:, axis, i], ctr[:, axis, 0], out=diff)
+            row.addcmul_(diff, diff)
+    limit = radius * radius if radius is not None else _ELIGIBLE_D2
+    return Window(table.flat.view(1, S, L), d2.view(B, S, L), limit)
 
 
 def upsample_candidates(
@@ -218,7 +230,7 @@ def upsample_candidates(
     nbr = flat_source(src_xyz.detach()).gather(2, flat.view(1, 1, S * M).expand(1, 3, S * M)).view(1, 3, S, M)
     d2 = nbr.sub_(centres.take(ctr_xyz.detach())[:, :, None]).square_().sum(1)  # [1, S, M]
     ok = (src_valid.reshape(-1)[flat] & (index >= 0))[None] & (d2 <= radius * radius)  # [1, S, M]
-    return Window(flat[None], ok, d2.masked_fill_(~ok, torch.inf))
+    return Window(flat[None], d2.masked_fill_(~ok, torch.inf), radius * radius, ok)
 
 
 def select_random_k(win: Window, k: int, training: bool, seed: int = 0) -> tuple[Tensor, Tensor]:
@@ -260,10 +272,11 @@ def _first_k_in_order(win: Window, k: int, order: Tensor) -> tuple[Tensor, Tenso
 
 def select_knn(win: Window, k: int) -> tuple[Tensor, Tensor]:
     """The K nearest eligible slots per centre (exact within the window, spec §6): same outputs as `select_random_k`."""
-    S = win.ok.shape[1]
+    S = win.d2.shape[1]
     k = min(k, S)
-    slot = win.d2.topk(k, dim=1, largest=False).indices  # [B, K, L]; ineligible slots rank last (window_candidates)
-    return _take(win, slot)
+    d2, slot = win.d2.topk(k, dim=1, largest=False)  # [B, K, L]; ineligible slots rank last (window_candidates)
+    B = slot.shape[0]
+    return win.index.expand(B, -1, -1).gather(1, slot), d2 <= win.limit
 
 
 def _take(win: Window, slot: Tensor) -> tuple[Tensor, Tensor]:
