@@ -193,6 +193,9 @@ def test_cost_volume_equals_its_formulas(training):
     g_want = torch.autograd.grad((want * weights).sum(), list(net.parameters()))
     for a, b in zip(g_got, g_want):
         torch.testing.assert_close(a, b, atol=1e-3, rtol=1e-3)
+    empty = PointLevel(f1.xyz * 0, torch.zeros_like(f1.valid), f1.feat * 0)  # no valid centre (eval: M = 0)
+    out = net(empty, f2)
+    assert out.shape == want.shape and not out.any()
 
 
 @pytest.mark.parametrize("training", [True, False])

@@ -126,12 +126,12 @@ class AttentiveCostVolume(nn.Module):
         # ... gathered per slot, plus the one per-slot term, w_n·|q − p|. (In place: index_select's backward
         # needs only the index.)
         z = (at_f2 @ on_point.t()).index_select(0, nbr)  # [K·M, Dh + 64]
-        z.view(K, M, -1).add_(per_centre)
+        z.unflatten(0, (K, M)).add_(per_centre)
         z.addcmul_(distance(at_f2[:, :3].index_select(0, nbr).view(K, M, 3), p), torch.cat((hn, gn)))
         h = self.h_mlp.rows(self.h_mlp.activate(0, z[:, :Dh]), start=1)  # [K·M, 64]
         fc_geo = self.geo1.activate(0, z[:, Dh:])  # [K·M, 64]
-        w = masked_softmax(self.attn1.rows(torch.cat((fc_geo, h), 1)).view(K, M, -1), ok)  # [K, M, 64]
-        e = (w * h.view(K, M, -1)).sum(0)  # [M, 64]
+        w = masked_softmax(self.attn1.rows(torch.cat((fc_geo, h), 1)).unflatten(0, (K, M)), ok)  # [K, M, 64]
+        e = (w * h.unflatten(0, (K, M))).sum(0)  # [M, 64]
 
         # Stage 2: smooth e over K random f1 neighbours within the radius.
         table2 = window_table((H, W), (H, W), self.stage2_window, device=p1.device)
@@ -150,13 +150,13 @@ class AttentiveCostVolume(nn.Module):
         e_nbr = e_rows.index_select(0, nbr2).view(K2, M, E)  # [K2, M, 64]
         geo_centre = p @ g2p.t() if g2_shift is None else torch.addmm(g2_shift, p, g2p.t())  # [M, 64]
         zg = (q1_rows @ g2q.t()).index_select(0, nbr2)  # [K2·M, 64]
-        zg.view(K2, M, -1).add_(geo_centre)
+        zg.unflatten(0, (K2, M)).add_(geo_centre)
         fc_geo2 = self.geo2.activate(0, zg.addcmul_(distance(q1_rows.index_select(0, nbr2).view(K2, M, 3), p), g2n))
         a_centre = f1_p @ a_f1.t() if a_shift is None else torch.addmm(a_shift, f1_p, a_f1.t())  # [M, Da]
         za = (e_rows @ a_e.t()).index_select(0, nbr2)  # [K2·M, Da]: attn2's term on e_nbr
-        za.view(K2, M, -1).add_(a_centre)
+        za.unflatten(0, (K2, M)).add_(a_centre)
         logits = self.attn2.rows(self.attn2.activate(0, za.addmm_(fc_geo2, a_geo.t())), start=1)  # [K2·M, 64]
-        out = (masked_softmax(logits.view(K2, M, -1), ok2) * e_nbr).sum(0)  # [M, 64]
+        out = (masked_softmax(logits.unflatten(0, (K2, M)), ok2) * e_nbr).sum(0)  # [M, 64]
         return centres.put(out.t()[None]).view(B, E, H, W)
 
 
