@@ -48,7 +48,6 @@ class Centres:
             flat = y.new_zeros(D, self.B * self.L).index_copy_(1, self.rows, y[0])  # [D, B·L]
         return flat.view(D, self.B, self.L).transpose(0, 1).contiguous()  # [B, D, L]
 
-
     def put_rows(self, y: Tensor) -> Tensor:
         """Channels-last `[M, D]` -> `[B·L, D]`, zero at the centres left out."""
         if self.rows is None:

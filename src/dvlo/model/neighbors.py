@@ -23,9 +23,10 @@ Selection:
 Distances: for a downsampling or same-grid window (set conv, cost volume) the slots of all centres are a strided
 view of the padded source grid (`Tensor.as_strided`, no copy), so d² is a few elementwise passes that read the grid
 in order, one window row at a time; empty pixels and padded rows get coordinates `_FAR` (1e8 m) away, which puts
-every ineligible slot far without a separate mask pass. On the paper's l0 refinement window (451 slots × 3600 centres) search plus top-K
-take 28 ms of CPU instead of 43 ms with the slots gathered through the index table (one thread, busy machine). An
-upsampling window (centre h // s_h) is not a strided view and keeps the gather.
+every ineligible slot far without a separate mask pass. On the paper's l0 refinement window (451 slots × 3600
+centres) search plus top-K took 28 ms of CPU instead of 43 ms with the slots gathered through the index table (one
+thread, busy machine), before the row-at-a-time d². An upsampling window (centre h // s_h) is not a strided view
+and keeps the gather.
 """
 
 from __future__ import annotations

@@ -37,7 +37,7 @@ class SharedMLP(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """`x` `[B, C, *spatial]` -> `[B, D, *spatial]`."""
-        B, C, *spatial = x.shape
+        B, _, *spatial = x.shape
         h = x.flatten(2)  # [B, C, N] (flatten, not reshape(B, C, -1): N may be 0, no centre valid)
         for i in range(len(self.convs)):
             w, shift = self._layer_weights(i)
