@@ -201,8 +201,12 @@ def test_range_image_of_real_scan_fills_like_kitti(shared_data):
     assert 0.65 < fill < 0.8, fill
     grid_xyz = gather_to_grid(xyz, idx)  # [1, 3, 64, 1800]
     assert grid_xyz.shape == (1, 3, 64, 1800)
-    planar, planar_idx = range_image(xyz, xyz.norm(dim=-1) > 0, CylindricalGrid())  # its planar gather
-    assert torch.equal(planar_idx, idx) and torch.equal(planar, grid_xyz)
+    # Each filled pixel holds its point, each empty one zeros (the planar gather against plain indexing).
+    filled = idx[0] >= 0
+    torch.testing.assert_close(grid_xyz[0].permute(1, 2, 0)[filled], xyz[0, idx[0][filled]], rtol=0, atol=0)
+    assert not grid_xyz[0].permute(1, 2, 0)[~filled].any()
+    grid_again, idx_again = range_image(xyz, xyz.norm(dim=-1) > 0, CylindricalGrid())
+    assert torch.equal(idx_again, idx) and torch.equal(grid_again, grid_xyz)
 
 
 def test_camera_projection_and_fusion_mask():

@@ -86,27 +86,24 @@ def cylindrical_index(xyz: Tensor, valid: Tensor, grid: CylindricalGrid) -> Tens
 
 
 def gather_to_grid(values: Tensor, index: Tensor) -> Tensor:
-    """Scatter per-point values onto the grid: `[B, N, C]` with index `[B, H, W]` -> `[B, C, H, W]`, 0 where empty."""
+    """Scatter per-point values onto the grid: `[B, N, C]` with index `[B, H, W]` -> `[B, C, H, W]`, 0 where empty.
+
+    Gathered from planar rows `[B, C, N]`, which the grid layout wants anyway: on the interleaved `[B, N, C]` the
+    gather, the empty-pixel mask and the final transpose took 4.4 ms for the 64×1800 range image (C = 3) and
+    0.48 ms for a warped l0 (C = 19), planar 2.1 and 0.32 ms (one thread).
+    """
     B, H, W = index.shape
     C = values.shape[-1]
-    flat = index.view(B, H * W)
-    picked = values.gather(1, flat.clamp_min(0)[..., None].expand(B, H * W, C))  # [B, HW, C]
-    picked = picked * (flat >= 0)[..., None].to(values.dtype)
-    return picked.transpose(1, 2).reshape(B, C, H, W)
+    flat = index.view(B, 1, H * W)
+    planar = values.movedim(-1, -2).contiguous()  # [B, C, N]
+    picked = planar.gather(2, flat.clamp_min(0).expand(B, C, H * W)) * (flat >= 0).to(values.dtype)  # [B, C, HW]
+    return picked.view(B, C, H, W)
 
 
 def range_image(xyz: Tensor, valid: Tensor, grid: CylindricalGrid) -> tuple[Tensor, Tensor]:
-    """The xyz pseudo image of spec §1: `[B, N, 3]` -> (xyz grid `[B, 3, H, W]`, point index `[B, H, W]`).
-
-    `gather_to_grid`'s values, gathered from planar x, y, z rows: on the interleaved `[B, N, 3]` the gather and the
-    empty-pixel mask took 3.6 ms for a 64×1800 grid (one thread), planar 0.5 ms.
-    """
+    """The xyz pseudo image of spec §1: `[B, N, 3]` -> (xyz grid `[B, 3, H, W]`, point index `[B, H, W]`)."""
     index = cylindrical_index(xyz, valid, grid)
-    B, H, W = index.shape
-    flat = index.view(B, 1, H * W)
-    planar = xyz.movedim(-1, -2).contiguous()  # [B, 3, N]
-    picked = planar.gather(2, flat.clamp_min(0).expand(B, 3, H * W)) * (flat >= 0).to(xyz.dtype)  # [B, 3, HW]
-    return picked.view(B, 3, H, W), index
+    return gather_to_grid(xyz, index), index
 
 
 @dataclass(frozen=True)
