@@ -9,7 +9,7 @@ import pytest
 import torch
 from conftest import RAW_DATE, RAW_DRIVE
 
-from dvlo.direct_alignment import AlignmentConfig, DirectAligner, grid_normals
+from dvlo.direct_alignment import AlignmentConfig, DirectAligner, _subset, grid_normals
 from dvlo.sim import SimConfig, build_sequence
 from dvlo.sim.camera import kitti_calib
 from dvlo.sim.render import FrameRenderer
@@ -181,6 +181,7 @@ def test_no_normals_across_creases_leaves_little_pitch_bias_at_the_true_pose():
         al = DirectAligner(kitti_calib(), AlignmentConfig(normal_crease_ratio=ratio, geometry_normals="target",
                                                           geometry_points=100_000))
         cur, prev = al.frame(cur_scan, None), al.frame(prev_scan, None)
-        H, g = al._geometric_system(T, *al._plane_points(cur), prev)
+        q = _subset(cur.scan, al.config.geometry_points, al.config.seed + 1)  # the range check's points, as refine
+        H, g = al._geometric_system(T, *al._plane_points(cur, q), prev)
         pitch[ratio] = abs(math.degrees(float(torch.linalg.solve(H, -g)[1]))) * 1000  # mdeg
     assert pitch[3.0] < 2.0 and pitch[None] > 2 * pitch[3.0], pitch

@@ -267,7 +267,7 @@ class DirectAligner:
         if float(_sample(cur.pyramid[0][:1], project_to_image(p, self.P[0], self.Tr)[0]).std()) < 1e-3:
             return T  # a black or flat image: nothing for the images to see
         q = _subset(cur.scan, cfg.geometry_points, cfg.seed + 1)  # [m, 3] the LiDAR points, all around
-        x, xn = self._plane_points(cur)  # [m', 3] those of the point-to-plane term, their normals [m', 3] or None
+        x, xn = self._plane_points(cur, q)  # [m', 3] those of the point-to-plane term, their normals [m', 3] or None
 
         T_net = torch.as_tensor(T, dtype=torch.float64)  # poses stay float64; `_moved` applies them in float32
         accepted = self._kept(T_net, T_net, p, q, x, xn, cur, prev)  # [(Tk, a, b)] of the results kept
@@ -323,14 +323,15 @@ class DirectAligner:
         v, u = cylindrical_pixels(X, self.grid)
         return v * self.grid.width + u
 
-    def _plane_points(self, cur: AlignFrame) -> tuple[Tensor, Tensor | None]:
-        """Frame i's points of the point-to-plane term, a fixed random subset: its raw points (normals None), or
-        with symmetric normals the points of its range image that have a normal, with those normals. (The range
-        check keeps the raw points: on a tunnel's walls, seen at grazing angles, the range-image points raised its
-        residual at the right pose by just over 1 cm and so refused 9 of validation 41's tunnel frames.)"""
+    def _plane_points(self, cur: AlignFrame, q: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Frame i's points of the point-to-plane term: the raw points q of the range check (normals None), or with
+        symmetric normals a fixed random subset of its range image's points that have a normal, with those
+        normals. (The range check keeps the raw points: on a tunnel's walls, seen at grazing angles, the range-image
+        points raised its residual at the right pose by just over 1 cm and so refused 9 of validation 41's tunnel
+        frames.)"""
         cfg = self.config
         if cfg.geometry_normals == "target":
-            return _subset(cur.scan, cfg.geometry_points, cfg.seed + 1), None
+            return q, None
         has = (cur.normals != 0).any(1) & ~cur.grid_xyz[:, 0].isnan()  # (an empty pixel may get a normal from its
         # neighbours; it has no point)
         both = _subset(torch.cat((cur.grid_xyz[has], cur.normals[has]), 1), cfg.geometry_points, cfg.seed + 1)
