@@ -117,6 +117,7 @@ class AttentiveCostVolume(nn.Module):
         Dh = h_geo.shape[0]
         # One product per f2 point, [q, f2_q] -> h's and FC(geo)'s terms (FC(geo) has none on f2_q) ...
         at_f2 = point_rows(torch.cat((f2.xyz.reshape(B, 3, L), f2.feat.reshape(B, C2, L)), 1))  # [B·L, 3 + C2]
+        q2_rows = point_rows(f2.xyz.reshape(B, 3, L)).contiguous()  # [B·L, 3]: see q1_rows
         on_point = torch.cat((torch.cat((hq, h_f2), 1), F.pad(gq, (0, C2))))  # [Dh + 64, 3 + C2]
         # ... one per centre, [p, f1_p] (FC(geo) has none on f1_p) ...
         on_centre = torch.cat((torch.cat((hp, h_f1), 1), F.pad(gp, (0, C1))))  # [Dh + 64, 3 + C1]
@@ -127,7 +128,7 @@ class AttentiveCostVolume(nn.Module):
         # needs only the index.)
         z = (at_f2 @ on_point.t()).index_select(0, nbr)  # [K·M, Dh + 64]
         z.unflatten(0, (K, M)).add_(per_centre)
-        z.addcmul_(distance(at_f2[:, :3].index_select(0, nbr).view(K, M, 3), p), torch.cat((hn, gn)))
+        z.addcmul_(distance(q2_rows.index_select(0, nbr).view(K, M, 3), p), torch.cat((hn, gn)))
         h = self.h_mlp.rows(self.h_mlp.activate(0, z[:, :Dh]), start=1)  # [K·M, 64]
         fc_geo = self.geo1.activate(0, z[:, Dh:])  # [K·M, 64]
         w = masked_softmax(self.attn1.rows(torch.cat((fc_geo, h), 1)).unflatten(0, (K, M)), ok)  # [K, M, 64]
@@ -146,7 +147,9 @@ class AttentiveCostVolume(nn.Module):
         E = self.out_ch
         # Per f1 point: q, e_q and their terms in FC(geo) and in attn2's first layer, gathered per slot.
         e_rows = centres.put_rows(e)  # [B·L, 64], zero at invalid pixels
-        q1_rows = point_rows(p1)  # [B·L, 3]
+        # Contiguous: index_select from a strided source takes an elementwise path (l0, one thread: 0.84 ms for the
+        # f2 points' rows, 0.13 ms from a contiguous copy).
+        q1_rows = point_rows(p1).contiguous()  # [B·L, 3]
         e_nbr = e_rows.index_select(0, nbr2).view(K2, M, E)  # [K2, M, 64]
         geo_centre = p @ g2p.t() if g2_shift is None else torch.addmm(g2_shift, p, g2p.t())  # [M, 64]
         zg = (q1_rows @ g2q.t()).index_select(0, nbr2)  # [K2·M, 64]

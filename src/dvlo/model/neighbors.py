@@ -266,9 +266,12 @@ def _first_k_in_order(win: Window, k: int, order: Tensor) -> tuple[Tensor, Tenso
     rank = ok_in_order.cumsum(-1, dtype=torch.int32)  # [B, L, S], non-decreasing along S
     want = torch.arange(1, k + 1, dtype=torch.int32, device=rank.device).expand(B, L, k).contiguous()  # [B, L, K]
     pos = torch.searchsorted(rank, want)  # [B, L, K]: S where the j-th eligible slot does not exist
-    slot = order[pos.clamp_max(S - 1)].transpose(1, 2)  # [B, K, L]
-    index, ok = _take(win, slot)
-    return index, ok & (pos < S).transpose(1, 2)
+    slot = order[pos.clamp_max(S - 1)]  # [B, L, K]
+    # Gathered along the last axis of the transposed [B, L, S] view with this [B, L, K] index and returned as a
+    # [B, K, L] view: gathering along S with a transposed index was 2× slower. A pick that exists is eligible
+    # (rank rises only at eligible slots), so ok needs no gather (l0 set conv: 2.2 -> 0.7 ms for both).
+    index = win.index.expand(B, -1, -1).transpose(1, 2).gather(2, slot)  # [B, L, K]
+    return index.transpose(1, 2), (pos < S).transpose(1, 2)
 
 
 def select_knn(win: Window, k: int) -> tuple[Tensor, Tensor]:
