@@ -21,7 +21,9 @@ What it measures, per frame, batch 1, paper config (64×1800 grid, 384×1296 ima
 The five real frames are replayed forwards and backwards (0 1 2 3 4 3 2 1 0 1 …) so consecutive frames stay
 neighbours. Timings on a shared machine are noisy: the table says which machine and how many torch threads, and
 each row's host steal (`dvlo.machine.cpu_counters`: the share of the machine's CPU time the hypervisor gave to other
-guests while the row ran; "-" off Linux). A row with much steal is slow for reasons outside the code.
+guests while the row ran; "-" off Linux). A row with much steal is slow for reasons outside the code. On CPU the
+header also gives a matmul's GFLOP/s on 1 thread and on the benchmark's threads (`dvlo.machine.thread_scaling`),
+measured before the rows: what a second thread is worth on the host at that moment.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dvlo.machine import cpu_counters, cpu_name, format_steal, keep_freed_memory, steal_share
+from dvlo.machine import cpu_counters, cpu_name, format_steal, keep_freed_memory, steal_share, thread_scaling
 
 REPO = Path(__file__).resolve().parents[1]
 RAW_DATE = REPO.parent / "shared" / "data" / "kitti-raw-mini" / "2011_09_26"
@@ -162,6 +164,7 @@ def main(argv: list[str] | None = None) -> None:
     images = [read_image(p) for p in drive.image_paths]
     order = replay(args.warmup + args.frames, len(scans))
     base_rss = rss_mib()
+    probe = thread_scaling(torch.get_num_threads()) if device.type == "cpu" else None
 
     rows = []
     models = {}
@@ -192,6 +195,8 @@ def main(argv: list[str] | None = None) -> None:
           f"{len(scans)} real frames of {DRIVE} replayed; scans of {min(len(s) for s in scans)}-"
           f"{max(len(s) for s in scans)} points; process RSS before the models: {base_rss:.0f} MiB; malloc: "
           + ("freed memory kept (keep_freed_memory)" if kept else "glibc's default thresholds"))
+    if probe:
+        print(probe)
     print()
     print("| method | median ms/frame | p90 ms/frame | median CPU ms/frame | "
           "Local Fusers ms/frame (CPU time; CUDA: events) | peak RSS MiB (cumulative) | peak GPU MiB | "

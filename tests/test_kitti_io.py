@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import platform
+import re
 import shutil
 import subprocess
 import sys
@@ -141,6 +142,25 @@ def test_host_steal_from_proc_stat(tmp_path):
     assert cpu_counters(tmp_path / "missing") is None
     assert steal_share(None, after) is None and format_steal(None) == "-"
     assert steal_share(after, after) is None  # no time passed: no share
+
+
+def test_thread_scaling_probe_restores_the_thread_count():
+    """The host probe measures a real matmul rate on 1 and on N threads and leaves torch's thread count as it was."""
+    import torch
+
+    from dvlo.machine import matmul_gflops, thread_scaling
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        assert 0.1 < matmul_gflops(1, n=256, repeats=2) < 1e5  # GFLOP/s of one core: finite and plausible
+        assert torch.get_num_threads() == 2
+        line = thread_scaling(2)
+        assert torch.get_num_threads() == 2
+        assert re.fullmatch(r"host probe: .* \d+ GFLOP/s on 1 thread and \d+ on 2 \(×\d+\.\d\d\)", line), line
+        assert thread_scaling(1).endswith("GFLOP/s on 1 thread")
+    finally:
+        torch.set_num_threads(before)
 
 
 @pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="mallopt thresholds are glibc's")

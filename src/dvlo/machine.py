@@ -52,6 +52,43 @@ def keep_freed_memory() -> bool:
     return bool(mallopt(_M_MMAP_THRESHOLD, KEEP_FREED_BYTES)) and bool(mallopt(_M_TRIM_THRESHOLD, KEEP_FREED_BYTES))
 
 
+def matmul_gflops(threads: int, n: int = 1024, repeats: int = 10) -> float:
+    """GFLOP/s of an n×n float32 matmul on `threads` torch threads, the best of `repeats`: what the host's cores
+    deliver to dense work right now. Restores torch's thread count.
+
+    A benchmark prints it for 1 thread and for its own count beside its timings. On this project's 2-CPU cloud
+    machine the second thread was worth only 1.06-1.17× to a plain matmul on 2026-12-17, where the network itself
+    had run 1.7× faster on 2 threads the day before: without the probe, such a table reads as slow code.
+    """
+    import time
+
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        a, b = torch.randn(n, n), torch.randn(n, n)
+        a @ b  # warm-up: the thread pool and the library's first-call setup
+        best = float("inf")
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            a @ b
+            best = min(best, time.perf_counter() - t0)
+    finally:
+        torch.set_num_threads(before)
+    return 2.0 * n**3 / best / 1e9
+
+
+def thread_scaling(threads: int) -> str:
+    """One line for a benchmark header: the matmul probe on 1 and on `threads` threads, and their ratio."""
+    one = matmul_gflops(1)
+    if threads <= 1:
+        return f"host probe: a 1024² float32 matmul runs at {one:.0f} GFLOP/s on 1 thread"
+    many = matmul_gflops(threads)
+    return (f"host probe: a 1024² float32 matmul runs at {one:.0f} GFLOP/s on 1 thread and {many:.0f} on {threads} "
+            f"(×{many / one:.2f})")
+
+
 def cpu_counters(stat: str | Path = "/proc/stat") -> tuple[int, int] | None:
     """(steal, total) CPU time of the whole machine since boot, in clock ticks; None where /proc/stat is missing.
 
