@@ -48,7 +48,7 @@ from torch import Tensor
 
 from dvlo.data.calib import Calib
 from dvlo.geometry.projection import CylindricalGrid, cylindrical_index, cylindrical_pixels, project_to_image
-from dvlo.geometry.se3 import axis_angle_to_matrix, rotation_angle
+from dvlo.geometry.se3 import axis_angle_to_matrix, rotation_angle, rows_times
 
 
 @dataclass(frozen=True)
@@ -186,7 +186,7 @@ def _subset(p: Tensor, n: int, seed: int) -> Tensor:
 def _moved(T: Tensor, points: Tensor) -> Tensor:
     """Points `[n, 3]` (float32) moved by the float64 pose T `[4, 4]`."""
     T = T.float()
-    return points @ T[:3, :3].T + T[:3, 3]
+    return rows_times(points, T[:3, :3]) + T[:3, 3]
 
 
 def _huber(r: Tensor, delta: float) -> Tensor:
@@ -404,7 +404,7 @@ class DirectAligner:
         h2 = cam @ P[2, :3] + P[2, 3]
         du = (P[0, :3][None] - uv[:, 0:1] * P[2, :3][None]) / h2[:, None]  # [m, 3]
         dv = (P[1, :3][None] - uv[:, 1:2] * P[2, :3][None]) / h2[:, None]
-        g_X = (s[:, 1:2] * du + s[:, 2:3] * dv) @ self.Tr[:3, :3]  # [m, 3] ∂I/∂X (LiDAR frame i−1)
+        g_X = rows_times(s[:, 1:2] * du + s[:, 2:3] * dv, self.Tr[:3, :3].T)  # [m, 3] ∂I/∂X (LiDAR frame i−1)
         # X' = exp(ω) X + ν: ∂X/∂ω = −[X]×, so ∂I/∂ω = X × ∂I/∂X; ∂I/∂ν = ∂I/∂X
         J = torch.cat((torch.linalg.cross(X, g_X, dim=1), g_X, -template[:, None], -torch.ones_like(r)[:, None]), 1)
         Jw = J * (_huber_weights(r, 1.0) / cfg.huber)[:, None]
@@ -424,7 +424,7 @@ class DirectAligner:
         ok = ((X - y).norm(dim=1) < cfg.max_pair_distance) & (n != 0).any(1)  # empty pixels fail both (NaN, 0)
         X, y, n = X[ok], y[ok], n[ok]
         if qn is not None:
-            nx = qn[ok] @ Tk[:3, :3].float().T  # frame i's normals in frame i−1
+            nx = rows_times(qn[ok], Tk[:3, :3].float())  # frame i's normals in frame i−1
             n = F.normalize(n + torch.where(((nx * n).sum(1) < 0)[:, None], -nx, nx), dim=1)
         return X, n, ((X - y) * n).sum(1) / cfg.geometry_huber
 

@@ -12,6 +12,8 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from dvlo.geometry.se3 import rows_times
+
 
 @dataclass(frozen=True)
 class CylindricalGrid:
@@ -122,8 +124,8 @@ def project_to_image(xyz_velo: Tensor, P: Tensor, Tr: Tensor) -> tuple[Tensor, T
     (pixel coordinates u', v' `[..., N, 2]`, depth `[..., N]` (third row of P·Tr·X), camera xyz `[..., N, 3]`).
     Pixel coordinates of points at or behind the image plane are returned as they come; `fusion_mask` drops them.
     """
-    cam = xyz_velo @ Tr[..., :3, :3].mT + Tr[..., None, :3, 3]  # [..., N, 3]
-    img = cam @ P[..., :3, :3].mT + P[..., None, :3, 3]  # [..., N, 3]
+    cam = rows_times(xyz_velo, Tr[..., :3, :3]) + Tr[..., None, :3, 3]  # [..., N, 3]
+    img = rows_times(cam, P[..., :3, :3]) + P[..., None, :3, 3]  # [..., N, 3]
     depth = img[..., 2]
     uv = img[..., :2] / torch.where(depth.abs() < 1e-9, torch.full_like(depth, 1e-9), depth)[..., None]
     return uv, depth, cam

@@ -123,9 +123,19 @@ def se3_inverse(T: Tensor) -> Tensor:
     return out
 
 
+def rows_times(x: Tensor, M: Tensor) -> Tensor:
+    """x @ Mᵀ for rows x `[..., N, k]` and a small matrix M `[..., m, k]`, as (M @ xᵀ)ᵀ made contiguous.
+
+    The same numbers, each entry the same k-term dot product (bitwise equal with MKL, checked on real scans), and
+    faster on CPU for k = 3, where the row form's product with 3 columns does not vectorise. Contiguous, because
+    the elementwise ops after it keep a transposed layout, and row-wise work on that was slower than the copy.
+    """
+    return (M @ x.mT).mT.contiguous()
+
+
 def transform_points(T: Tensor, p: Tensor) -> Tensor:
     """Apply [..., 4, 4] poses to [..., N, 3] points."""
-    return p @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]
+    return rows_times(p, T[..., :3, :3]) + T[..., None, :3, 3]
 
 
 def compose_qt(q1: Tensor, t1: Tensor, q2: Tensor, t2: Tensor) -> tuple[Tensor, Tensor]:
