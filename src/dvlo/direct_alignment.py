@@ -136,15 +136,15 @@ def grid_normals(xyz: Tensor, step: tuple[int, int] = (1, 1), crease_ratio: floa
     left, right = xyz.roll(sw, dims=1), xyz.roll(-sw, dims=1)
     nan_rows = torch.full_like(xyz[:sh], float("nan"))
     up, down = torch.cat((nan_rows, xyz[:-sh])), torch.cat((xyz[sh:], nan_rows))
-    limit = 0.1 * xyz.norm(dim=-1, keepdim=True) + 0.5
+    limit = 0.1 * _norm(xyz)[..., None] + 0.5
     far = torch.zeros_like(limit, dtype=torch.bool)
     for nb in (left, right, up, down):
-        far |= (nb - xyz).norm(dim=-1, keepdim=True) > limit
+        far |= _norm(nb - xyz)[..., None] > limit
     if crease_ratio is not None:  # a crease: the beam above and the one below lie at very different distances
-        du, dd = (up - xyz).norm(dim=-1, keepdim=True), (down - xyz).norm(dim=-1, keepdim=True)
+        du, dd = _norm(up - xyz)[..., None], _norm(down - xyz)[..., None]
         far |= torch.maximum(du, dd) > crease_ratio * torch.minimum(du, dd)
     n = torch.linalg.cross(right - left, down - up, dim=-1)
-    n = n / n.norm(dim=-1, keepdim=True)
+    n = n / _norm(n)[..., None]
     return torch.where(far | torch.isnan(n) | torch.isnan(xyz[..., :1]), torch.full_like(n, float("nan")), n)
 
 
@@ -189,6 +189,12 @@ def _moved(T: Tensor, points: Tensor) -> Tensor:
     return rows_times(points, T[:3, :3]) + T[:3, 3]
 
 
+def _norm(x: Tensor) -> Tensor:
+    """|x| of 3-vectors `[..., 3]` -> `[...]`, as sqrt((x ⊙ x) @ 1): a product in place of a reduction over a 3-wide
+    axis, which does not vectorise (30 000 rows: 0.46 -> 0.11 ms, one thread). NaN stays NaN."""
+    return ((x * x) @ x.new_ones(3)).sqrt()
+
+
 def _huber(r: Tensor, delta: float) -> Tensor:
     """The Huber loss of each residual."""
     a = r.abs()
@@ -222,7 +228,7 @@ class DirectAligner:
         zbuf = None
         if pyramid is not None and self.config.occlusion_ratio is not None:
             zbuf = self._depth_buffer(p, tuple(pyramid[self.config.occlusion_level].shape[-2:]))
-        return AlignFrame(p, pyramid, xyz.view(-1, 3), normals.view(-1, 3), xyz.norm(dim=-1).view(-1), zbuf)
+        return AlignFrame(p, pyramid, xyz.view(-1, 3), normals.view(-1, 3), _norm(xyz).view(-1), zbuf)
 
     def _buffer_pixels(self, X: Tensor, hw: tuple[int, int]) -> tuple[Tensor, Tensor, Tensor]:
         """Points `[n, 3]` (LiDAR) -> (row-major pixel `[n]` at the occlusion level, camera depth `[n]`, in view
@@ -386,7 +392,7 @@ class DirectAligner:
         """Mean truncated |range| difference between points q of frame i moved by T and frame i−1's range image
         at the pixels they land on (m)."""
         X = _moved(T, q)
-        d = (X.norm(dim=1) - prev.ranges.index_select(0, self._pixel(X))).abs()
+        d = (_norm(X) - prev.ranges.index_select(0, self._pixel(X))).abs()
         tau = self.config.geometry_truncation
         return float(torch.where(torch.isnan(d), torch.full_like(d, tau), d.clamp_max(tau)).mean())
 
@@ -421,11 +427,12 @@ class DirectAligner:
         X = _moved(Tk, q)  # [m, 3]
         pix = self._pixel(X)
         y, n = prev.grid_xyz.index_select(0, pix), prev.normals.index_select(0, pix)
-        ok = ((X - y).norm(dim=1) < cfg.max_pair_distance) & (n != 0).any(1)  # empty pixels fail both (NaN, 0)
+        ok = (_norm(X - y) < cfg.max_pair_distance) & (n != 0).any(1)  # empty pixels fail both (NaN, 0)
         X, y, n = X[ok], y[ok], n[ok]
         if qn is not None:
             nx = rows_times(qn[ok], Tk[:3, :3].float())  # frame i's normals in frame i−1
-            n = F.normalize(n + torch.where(((nx * n).sum(1) < 0)[:, None], -nx, nx), dim=1)
+            n = n + torch.where(((nx * n).sum(1) < 0)[:, None], -nx, nx)
+            n = n / _norm(n).clamp_min(1e-12)[:, None]
         return X, n, ((X - y) * n).sum(1) / cfg.geometry_huber
 
     def _geometric_system(self, Tk, q, qn, prev: AlignFrame) -> tuple[Tensor, Tensor]:
