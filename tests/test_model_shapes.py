@@ -127,6 +127,44 @@ def test_shared_mlp_eval_folds_batch_norm():
         assert torch.allclose(rows, ref.permute(0, 2, 3, 1).reshape(-1, 8), atol=1e-5)
 
 
+def test_shared_mlp_folded_weights_follow_every_change():
+    """The eval fold is kept between calls without autograd, and redone whenever a weight or BN statistic changes
+    (in place, by load_state_dict, by a move), with autograd (gradients reach the parameters), and for parameters
+    made in inference mode (no version counter)."""
+    from dvlo.model.set_conv import SharedMLP
+
+    def textbook(mlp, x):
+        for conv, bn in zip(mlp.convs, mlp.norms):
+            x = torch.relu(bn(conv(x)))
+        return x
+
+    torch.manual_seed(0)
+    mlp = SharedMLP(8, (16, 8)).eval()
+    _randomise_batch_norms(mlp)
+    x = torch.randn(2, 8, 4, 7)
+    with torch.no_grad():
+        assert torch.allclose(mlp(x), textbook(mlp, x), atol=1e-5)
+        mlp.norms[0].running_mean.add_(0.5)  # in place
+        mlp.convs[1].weight.mul_(-1.0)
+        assert torch.allclose(mlp(x), textbook(mlp, x), atol=1e-5)
+        other = SharedMLP(8, (16, 8)).eval()
+        _randomise_batch_norms(other)
+        mlp.load_state_dict(other.state_dict())  # copies into the same storage: versions change
+        assert torch.allclose(mlp(x), textbook(other, x), atol=1e-5)
+        mlp.double()  # new storage
+        assert torch.allclose(mlp(x.double()), textbook(other, x).double(), atol=1e-5)
+    mlp.float()
+    out = mlp(x)  # eval with autograd: a fresh, differentiable fold
+    out.sum().backward()
+    assert mlp.convs[0].weight.grad is not None and mlp.norms[0].weight.grad is not None
+    with torch.inference_mode():
+        made = SharedMLP(8, (16, 8)).eval()
+        _randomise_batch_norms(made)
+        first = made(x)
+        made.norms[1].bias.add_(1.0)  # an inference tensor: no version counter to notice this
+        assert torch.allclose(made(x), textbook(made, x), atol=1e-5) and not torch.allclose(made(x), first)
+
+
 def _literal_cost_volume(net, f1, f2):
     """The cost volume as its formulas read (module docstring): the 10-d geometry and every MLP's input built per
     slot and concatenated, channel-first, with the module's own neighbour search and layers."""

@@ -34,6 +34,7 @@ class SharedMLP(nn.Module):
         self.convs = nn.ModuleList(nn.Conv2d(a, b, 1, bias=False) for a, b in zip(chs[:-1], chs[1:]))
         self.norms = nn.ModuleList(nn.BatchNorm2d(b) for b in widths)
         self.out_ch = widths[-1]
+        self._folded: dict[int, tuple[tuple, Tensor, Tensor]] = {}  # layer -> (key, W', b'), see _layer_weights
 
     def forward(self, x: Tensor) -> Tensor:
         """`x` `[B, C, *spatial]` -> `[B, D, *spatial]`."""
@@ -111,13 +112,32 @@ class SharedMLP(nn.Module):
         return z.relu_() if not torch.is_grad_enabled() else z.relu()
 
     def _layer_weights(self, i: int) -> tuple[Tensor, Tensor | None]:
-        """Layer i's 1×1 conv as a matrix `[D, C]`, BN folded in eval (W' = γ/σ·W), and the folded shift b'."""
+        """Layer i's 1×1 conv as a matrix `[D, C]`, BN folded in eval (W' = γ/σ·W), and the folded shift b'.
+
+        Without autograd the folded pair is kept until a tensor it comes from changes (its storage or its version
+        counter, which every in-place update bumps): folding all 83 layers of the paper network took 7 ms a
+        frame on one thread, all of it small ops. Parameters made in inference mode have no version counter, so
+        theirs is folded every time.
+        """
         w = self.convs[i].weight.flatten(1)  # [D, C]
         if self.training:
             return w, None
         bn = self.norms[i]
+        key = None
+        if not torch.is_grad_enabled():  # a pair with autograd history must not outlive its graph
+            try:
+                key = (bn.eps, *((t.data_ptr(), t._version) for t in
+                                 (self.convs[i].weight, bn.weight, bn.bias, bn.running_mean, bn.running_var)))
+            except RuntimeError:  # "Inference tensors do not track version counter"
+                key = None
+            cached = self._folded.get(i)
+            if key is not None and cached is not None and cached[0] == key:
+                return cached[1], cached[2]
         scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)  # [D]
-        return w * scale[:, None], bn.bias - bn.running_mean * scale  # b' = β − γμ/σ
+        folded = w * scale[:, None], bn.bias - bn.running_mean * scale  # b' = β − γμ/σ
+        if key is not None:
+            self._folded[i] = (key, *folded)
+        return folded
 
     def _norm_relu(self, i: int, h: Tensor, shift: Tensor | None) -> Tensor:
         """BN (batch statistics in training, the folded shift in eval) and ReLU, in place, of `[B, D, N]` (or, in
