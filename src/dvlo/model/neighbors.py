@@ -197,11 +197,14 @@ def window_candidates(
     # row-sized buffer that stays in cache: 2.5 instead of 8.1 ms for the l0 refinement window (one thread).
     d2 = src_xyz.new_empty(B, *slots.shape[2:])  # [B, kh, kw, Ho, Wo]
     diff = src_xyz.new_empty(B, *slots.shape[3:])  # [B, kw, Ho, Wo]
-    for i in range(slots.shape[2]):
-        row = torch.sub(slots[:, 0, i], ctr[:, 0, 0], out=d2[:, i]).square_()
-        for axis in (1, 2):
-            torch.sub(slots[:, axis, i], ctr[:, axis, 0], out=diff)
-            row.addcmul_(diff, diff)
+    sx, sy, sz = slots.unbind(1)  # [B, kh, kw, Ho, Wo] each (views taken once: each is a dispatched op)
+    cx, cy, cz = ctr[:, :, 0].unbind(1)  # [B, 1, Ho, Wo] each
+    for i, row in enumerate(d2.unbind(1)):
+        torch.sub(sx[:, i], cx, out=row).square_()
+        torch.sub(sy[:, i], cy, out=diff)
+        row.addcmul_(diff, diff)
+        torch.sub(sz[:, i], cz, out=diff)
+        row.addcmul_(diff, diff)
     limit = radius * radius if radius is not None else _ELIGIBLE_D2
     return Window(table.flat.view(1, S, L), d2.view(B, S, L), limit)
 

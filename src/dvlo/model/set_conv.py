@@ -119,21 +119,21 @@ class SharedMLP(nn.Module):
         frame on one thread, all of it small ops. Parameters made in inference mode have no version counter, so
         theirs is folded every time.
         """
-        w = self.convs[i].weight.flatten(1)  # [D, C]
         if self.training:
-            return w, None
+            return self.convs[i].weight.flatten(1), None  # [D, C]
         bn = self.norms[i]
         key = None
         if not torch.is_grad_enabled():  # a pair with autograd history must not outlive its graph
             try:
                 key = (bn.eps, *((t.data_ptr(), t._version) for t in
                                  (self.convs[i].weight, bn.weight, bn.bias, bn.running_mean, bn.running_var)))
-            except RuntimeError:  # "Inference tensors do not track version counter"
-                key = None
+            except RuntimeError:  # "Inference tensors do not track version counter": folded every time
+                pass
             cached = self._folded.get(i)
             if key is not None and cached is not None and cached[0] == key:
                 return cached[1], cached[2]
         scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)  # [D]
+        w = self.convs[i].weight.flatten(1)  # [D, C]
         folded = w * scale[:, None], bn.bias - bn.running_mean * scale  # b' = β − γμ/σ
         if key is not None:
             self._folded[i] = (key, *folded)
