@@ -266,8 +266,9 @@ def _first_k_in_order(win: Window, k: int, order: Tensor) -> tuple[Tensor, Tenso
     B, S, L = win.ok.shape
     # rows picked along S, then one transposing copy: 4× faster than indexing the transposed view's last axis
     ok_in_order = win.ok.index_select(1, order).transpose(1, 2).contiguous()  # [B, L, S]
-    rank = ok_in_order.cumsum(-1, dtype=torch.int32)  # [B, L, S], non-decreasing along S
-    want = torch.arange(1, k + 1, dtype=torch.int32, device=rank.device).expand(B, L, k).contiguous()  # [B, L, K]
+    count = torch.int16 if S < 2**15 else torch.int32  # int16: the cumsum 0.9 -> 0.36 ms at l0 (135 slots)
+    rank = ok_in_order.cumsum(-1, dtype=count)  # [B, L, S], non-decreasing along S
+    want = torch.arange(1, k + 1, dtype=count, device=rank.device).expand(B, L, k).contiguous()  # [B, L, K]
     pos = torch.searchsorted(rank, want)  # [B, L, K]: S where the j-th eligible slot does not exist
     slot = order[pos.clamp_max(S - 1)]  # [B, L, K]
     # Gathered along the last axis of the transposed [B, L, S] view with this [B, L, K] index and returned as a
