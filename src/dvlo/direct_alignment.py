@@ -403,8 +403,9 @@ class DirectAligner:
         X = _moved(Tk, p)  # [n, 3] frame i's points in LiDAR frame i−1
         uv, depth, cam = project_to_image(X, P, self.Tr)
         ok = _inside(uv, depth, tuple(target.shape[-2:]), cfg.min_depth)
-        s = _sample(target, uv)[ok]  # [m, 3]: I, ∂I/∂u, ∂I/∂v of frame i−1
-        X, cam, uv, template = X[ok], cam[ok], uv[ok], template[ok]
+        keep = ok.nonzero().squeeze(1)  # [m]: one nonzero for all five (a boolean index computes its own)
+        s = _sample(target, uv).index_select(0, keep)  # [m, 3]: I, ∂I/∂u, ∂I/∂v of frame i−1
+        X, cam, uv, template = (t.index_select(0, keep) for t in (X, cam, uv, template))
         r = (s[:, 0] - (a * template + b)) / cfg.huber
         # ∂(u, v)/∂cam through the projection h = P[:, :3] · cam + P[:, 3]: rows (P_0 − u P_2) / h_2, (P_1 − v P_2) / h_2
         h2 = cam @ P[2, :3] + P[2, 3]
@@ -427,13 +428,15 @@ class DirectAligner:
         X = _moved(Tk, q)  # [m, 3]
         pix = self._pixel(X)
         y, n = prev.grid_xyz.index_select(0, pix), prev.normals.index_select(0, pix)
-        ok = (_norm(X - y) < cfg.max_pair_distance) & (n != 0).any(1)  # empty pixels fail both (NaN, 0)
-        X, y, n = X[ok], y[ok], n[ok]
+        d = X - y  # [m, 3]
+        ok = (_norm(d) < cfg.max_pair_distance) & (n != 0).any(1)  # empty pixels fail both (NaN, 0)
+        keep = ok.nonzero().squeeze(1)  # one nonzero for every selection below
+        X, d, n = X.index_select(0, keep), d.index_select(0, keep), n.index_select(0, keep)
         if qn is not None:
-            nx = rows_times(qn[ok], Tk[:3, :3].float())  # frame i's normals in frame i−1
+            nx = rows_times(qn.index_select(0, keep), Tk[:3, :3].float())  # frame i's normals in frame i−1
             n = n + torch.where(((nx * n).sum(1) < 0)[:, None], -nx, nx)
             n = n / _norm(n).clamp_min(1e-12)[:, None]
-        return X, n, ((X - y) * n).sum(1) / cfg.geometry_huber
+        return X, n, (d * n).sum(1) / cfg.geometry_huber
 
     def _geometric_system(self, Tk, q, qn, prev: AlignFrame) -> tuple[Tensor, Tensor]:
         """Normal equations `[6, 6]`, `[6]` of the Huber point-to-plane cost over (ω, ν)."""
