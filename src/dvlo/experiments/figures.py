@@ -9,7 +9,7 @@ import numpy as np
 
 from dvlo.fileio import atomic_path
 from dvlo.metrics import kitti
-from dvlo.viz.trajectory_plots import EST_COLORS, GT_COLOR
+from dvlo.viz.trajectory_plots import EST_COLORS, GT_COLOR, set_length_axis
 
 
 def _save(fig, out_png: Path, dpi: int) -> None:
@@ -58,12 +58,14 @@ def plot_errors_by_length(out_png: str | Path, errors: dict[str, np.ndarray], ti
     FigureCanvasAgg(fig)
     ax_t, ax_r = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
     drawn = False
+    longest = 0.0
     for i, (label, err) in enumerate(errors.items()):
         by_len = kitti.errors_by_length(err) if len(err) else {}
         if not by_len:
             continue
         drawn = True
         L = np.array([float(k) for k in by_len])
+        longest = max(longest, float(L.max()))
         color = EST_COLORS[i % len(EST_COLORS)]
         ax_t.plot(L, [v["t_rel"] for v in by_len.values()], "-o", color=color, ms=4, label=label)
         ax_r.plot(L, [v["r_rel"] for v in by_len.values()], "-o", color=color, ms=4, label=label)
@@ -71,8 +73,7 @@ def plot_errors_by_length(out_png: str | Path, errors: dict[str, np.ndarray], ti
         ax.set_xlabel("Path Length [m]")
         ax.set_ylabel(ylabel)
         ax.grid(True, alpha=0.3)
-        ax.set_xlim(50, 850)
-        ax.set_xticks(kitti.SEGMENT_LENGTHS)
+        set_length_axis(ax, longest)
         if drawn:
             ax.legend(loc="best", fontsize="small")
             ax.set_ylim(bottom=0.0)

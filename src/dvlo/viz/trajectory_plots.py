@@ -23,6 +23,14 @@ EST_COLORS = ("#0000FF", "#00A000", "#FF8C00", "#8B00FF", "#00B5B5", "#A0522D", 
               "#000000")  # ten distinct colours: the benchmark draws seven estimates
 
 
+def set_length_axis(ax, longest: float) -> None:
+    """The x axis of an error-by-length plot: the devkit's segment lengths, up to the longest one evaluated (all
+    eight when none is), so that a 255 m drive's two points do not sit in the first quarter of an empty axis."""
+    shown = [L for L in kitti.SEGMENT_LENGTHS if L <= longest] or list(kitti.SEGMENT_LENGTHS)
+    ax.set_xlim(shown[0] - 50, shown[-1] + 50)
+    ax.set_xticks(shown)
+
+
 def plot_trajectories(
     out_png: str | Path,
     gt: np.ndarray,
@@ -46,6 +54,7 @@ def plot_trajectories(
     ax_path.plot(gt[:, 0, 3], gt[:, 2, 3], color=GT_COLOR, lw=1.6, label="Ground Truth")
     path_len = float(kitti.path_distances(gt)[-1])
     any_segments = False
+    longest = 0.0  # the longest segment length evaluated, for the length axis
     for k, (label, est) in enumerate(estimates.items()):
         est = np.asarray(est, dtype=np.float64)
         color = EST_COLORS[k % len(EST_COLORS)]
@@ -54,6 +63,7 @@ def plot_trajectories(
         if by_len:
             any_segments = True
             L = np.array(list(by_len))
+            longest = max(longest, float(L.max()))
             ax_t.plot(L, [v["t_rel"] for v in by_len.values()], "-o", color=color, ms=4, label=label)
             ax_r.plot(L, [v["r_rel"] for v in by_len.values()], "-o", color=color, ms=4, label=label)
     ax_path.plot(gt[0, 0, 3], gt[0, 2, 3], "ks", ms=9, label="Sequence Start", zorder=5)
@@ -67,8 +77,7 @@ def plot_trajectories(
     for ax, ylabel in ((ax_t, "Translation Error [%]"), (ax_r, "Rotation Error [deg/100m]")):
         ax.set_ylabel(ylabel)
         ax.grid(True, alpha=0.3)
-        ax.set_xlim(50, 850)
-        ax.set_xticks(kitti.SEGMENT_LENGTHS)
+        set_length_axis(ax, longest)
         top = max((float(np.max(line.get_ydata())) for line in ax.get_lines()), default=0.0)
         # Start at 0 like the devkit; headroom above the curves keeps the legend off them.
         ax.set_ylim(0.0, 1.3 * top if top > 0 else 1.0)
