@@ -271,11 +271,12 @@ def _first_k_in_order(win: Window, k: int, order: Tensor) -> tuple[Tensor, Tenso
     want = torch.arange(1, k + 1, dtype=count, device=rank.device).expand(B, L, k).contiguous()  # [B, L, K]
     pos = torch.searchsorted(rank, want)  # [B, L, K]: S where the j-th eligible slot does not exist
     slot = order[pos.clamp_max(S - 1)]  # [B, L, K]
-    # Gathered along the last axis of the transposed [B, L, S] view with this [B, L, K] index and returned as a
-    # [B, K, L] view: gathering along S with a transposed index was 2× slower. A pick that exists is eligible
-    # (rank rises only at eligible slots), so ok needs no gather (l0 set conv: 2.2 -> 0.7 ms for both).
+    # Gathered along the last axis of the transposed [B, L, S] view with this [B, L, K] index, then copied to
+    # [B, K, L]: gathering along S with a transposed index was 2× slower, and handing on transposed views made the
+    # set conv's later ops 6 % slower than these copies do. A pick that exists is eligible (rank rises only at
+    # eligible slots), so ok needs no gather. The l0 set conv: 0.88 of its time (in-process, alternated).
     index = win.index.expand(B, -1, -1).transpose(1, 2).gather(2, slot)  # [B, L, K]
-    return index.transpose(1, 2), (pos < S).transpose(1, 2)
+    return index.transpose(1, 2).contiguous(), (pos < S).transpose(1, 2).contiguous()
 
 
 def select_knn(win: Window, k: int) -> tuple[Tensor, Tensor]:
