@@ -57,8 +57,9 @@ def matmul_gflops(threads: int, n: int = 1024, repeats: int = 10) -> float:
     deliver to dense work right now. Restores torch's thread count.
 
     A benchmark prints it for 1 thread and for its own count beside its timings. On this project's 2-CPU cloud
-    machine the second thread was worth only 1.06-1.17× to a plain matmul on 2026-12-17, where the network itself
-    had run 1.7× faster on 2 threads the day before: without the probe, such a table reads as slow code.
+    machine the second thread was worth anywhere from 1.06× to 1.98× to a plain matmul within one hour of
+    2026-12-17, where the network had once run 1.7× faster on 2 threads: without the probe, a slow 2-thread table
+    reads as slow code.
     """
     import time
 
