@@ -155,7 +155,13 @@ def test_learning_rate_schedule():
 def test_short_training_on_simulated_data_lowers_validation_t_rel(tmp_path_factory, one_thread):
     """A few hundred pairs of reduced-resolution simulated highway driving: training must beat the untrained net.
 
-    Slow (about 3-5 minutes on 2 cores: the simulator and 90 steps); run with `make test-slow`.
+    Slow (about 3-5 minutes on 2 cores: the simulator and 180 steps); run with `make test-slow`.
+    Why 12 epochs: the validation drive is just over 100 m, so its t_rel rests on one or two segments and swings
+    from epoch to epoch (on the AMD host, 2026-12-17: 94, 108, 90, 31, 81, 114, 48, 96, 37, 21, 32, 29 % after
+    epochs 1-12, from 102 % untrained). After 6 epochs the 0.7 threshold was a coin toss that rounding decided (on
+    that host it failed at the commit that wrote it and at two later ones); from epoch 9 on every value was under
+    40 %.
+    The ATE falls more steadily (40 → 6.8 m), and is checked too.
     """
     import dataclasses
 
@@ -173,12 +179,13 @@ def test_short_training_on_simulated_data_lowers_validation_t_rel(tmp_path_facto
         simulate(root, [seq], cfg, progress=False)
     # No augmentation: a few dozen steps cannot learn to see through the random ±1 m / ±4.5° rigid jitter, but
     # they can learn the sequence's own motion, which is what this test asks.
-    cfg = TrainConfig(data=str(root), train=["00"], val=["01"], model="small", epochs=6, batch_size=4, workers=0,
+    cfg = TrainConfig(data=str(root), train=["00"], val=["01"], model="small", epochs=12, batch_size=4, workers=0,
                       log_every_steps=5, augment=AugmentConfig(enabled=False))
     trainer = Trainer(cfg, tmp_path_factory.mktemp("run"), progress=False)
-    before = trainer.validate()["val_t_rel"]
+    before = trainer.validate()
     result = trainer.fit()
-    after = trainer.validate()["val_t_rel"]
-    assert before is not None and after is not None
-    assert result["global_step"] == 6 * (60 // 4)
-    assert after < 0.7 * before, (before, after)
+    after = trainer.validate()
+    assert before["val_t_rel"] is not None and after["val_t_rel"] is not None
+    assert result["global_step"] == 12 * (60 // 4)
+    assert after["val_t_rel"] < 0.7 * before["val_t_rel"], (before, after)
+    assert after["val_ate"] < 0.5 * before["val_ate"], (before, after)
