@@ -48,7 +48,7 @@ from torch import Tensor
 
 from dvlo.data.calib import Calib
 from dvlo.geometry.projection import CylindricalGrid, cylindrical_index, cylindrical_pixels, project_to_image
-from dvlo.geometry.se3 import axis_angle_to_matrix, rotation_angle, rows_times
+from dvlo.geometry.se3 import axis_angle_to_matrix, rotation_angle, rows_times, transform_points
 
 
 @dataclass(frozen=True)
@@ -185,8 +185,7 @@ def _subset(p: Tensor, n: int, seed: int) -> Tensor:
 
 def _moved(T: Tensor, points: Tensor) -> Tensor:
     """Points `[n, 3]` (float32) moved by the float64 pose T `[4, 4]`."""
-    T = T.float()
-    return rows_times(points, T[:3, :3]) + T[:3, 3]
+    return transform_points(T.float(), points)
 
 
 def _norm(x: Tensor) -> Tensor:

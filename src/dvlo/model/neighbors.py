@@ -251,7 +251,7 @@ def select_random_k(win: Window, k: int, training: bool, seed: int = 0) -> tuple
     key = torch.rand(B, S, L, device=win.ok.device)  # [B, S, L]
     score = torch.where(win.ok, key, torch.full_like(key, -1.0))  # [B, S, L]
     slot = score.topk(k, dim=1).indices  # [B, K, L]
-    return _take(win, slot)
+    return _source_index(win, slot), win.ok.gather(1, slot)
 
 
 def _first_k_in_order(win: Window, k: int, order: Tensor) -> tuple[Tensor, Tensor]:
@@ -284,15 +284,12 @@ def select_knn(win: Window, k: int) -> tuple[Tensor, Tensor]:
     S = win.d2.shape[1]
     k = min(k, S)
     d2, slot = win.d2.topk(k, dim=1, largest=False)  # [B, K, L]; ineligible slots rank last (window_candidates)
-    B = slot.shape[0]
-    return win.index.expand(B, -1, -1).gather(1, slot), d2 <= win.limit
+    return _source_index(win, slot), d2 <= win.limit
 
 
-def _take(win: Window, slot: Tensor) -> tuple[Tensor, Tensor]:
-    B = slot.shape[0]
-    index = win.index.expand(B, -1, -1).gather(1, slot)  # [B, K, L] flat source pixel
-    ok = win.ok.gather(1, slot)  # [B, K, L]
-    return index, ok
+def _source_index(win: Window, slot: Tensor) -> Tensor:
+    """The flat source pixel `[B, K, L]` of each picked slot `[B, K, L]`."""
+    return win.index.expand(slot.shape[0], -1, -1).gather(1, slot)
 
 
 def strided_centres(xyz: Tensor, valid: Tensor, stride: tuple[int, int]) -> tuple[Tensor, Tensor]:
