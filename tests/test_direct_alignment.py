@@ -123,10 +123,15 @@ def test_grid_normals_of_a_wall_and_a_depth_jump():
     y, z = np.meshgrid(np.linspace(-1, 1, 9), np.linspace(-0.5, 0.5, 5))
     xyz = np.stack((np.full_like(y, 5.0), y, z), -1)
     xyz[:, 4, 0] = 10.0
-    n = grid_normals(torch.as_tensor(xyz, dtype=torch.float32)).numpy()
+    n = grid_normals(torch.as_tensor(xyz, dtype=torch.float32).permute(2, 0, 1)).permute(1, 2, 0).numpy()  # planar
     inner = n[1:-1, [1, 7]]  # rows 0 and 4 have no row above / below; columns next to the jump are cut
     assert np.allclose(np.abs(inner[..., 0]), 1.0, atol=1e-5) and np.allclose(inner[..., 1:], 0.0, atol=1e-5)
     assert np.isnan(n[:, 3:6]).all() and np.isnan(n[0]).all() and np.isnan(n[-1]).all()
+
+
+def _planar(points: np.ndarray) -> torch.Tensor:
+    """[N, 3] -> the aligner's planar float32 `[3, N]`."""
+    return torch.as_tensor(points.T, dtype=torch.float32).contiguous()
 
 
 def test_points_hidden_behind_a_pole_are_not_visible():
@@ -139,13 +144,13 @@ def test_points_hidden_behind_a_pole_are_not_visible():
     al = DirectAligner(kitti_calib())
     image = np.random.default_rng(0).integers(0, 255, (376, 1241, 3), dtype=np.uint8)
     frame = al.frame(np.concatenate((wall, pole)), image)
-    seen = al.visible(torch.as_tensor(wall, dtype=torch.float32), frame).numpy()
+    seen = al.visible(_planar(wall), frame).numpy()
     inner = (np.abs(wall[:, 1]) < 0.5) & (np.abs(wall[:, 2]) < 1.0)  # behind the pole from the camera
     outer = np.abs(wall[:, 1]) > 1.2
     assert not seen[inner].any() and seen[outer].all()
-    assert al.visible(torch.as_tensor(pole, dtype=torch.float32), frame).all()
+    assert al.visible(_planar(pole), frame).all()
     no_test = DirectAligner(kitti_calib(), AlignmentConfig(occlusion_ratio=None))
-    assert no_test.visible(torch.as_tensor(wall, dtype=torch.float32), no_test.frame(wall, image)).all()
+    assert no_test.visible(_planar(wall), no_test.frame(wall, image)).all()
 
 
 def _scan_of(centre: np.ndarray, sphere: tuple[np.ndarray, float]) -> np.ndarray:

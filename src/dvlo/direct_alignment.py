@@ -33,6 +33,11 @@ where the network was within 0.1 m; the range residual rose by 0.07-0.15 m there
 good alignments). With `constant_velocity_start`, `Odometry` also hands in the previous frame's motion as a second
 start, and of the kept results the one with the lower photometric cost wins: the network can be a metre off on a
 highway, beyond the alignment's reach.
+
+Layout: every point set is planar, `[3, n]` (x, y and z each a contiguous row), as the network's range grid is.
+The elementwise work of a Gauss-Newton step then runs along rows of n floats; on interleaved `[n, 3]` rows an op
+over the 3-wide axis (a cross product, a dot product, a norm) does not vectorise (8000 points, one thread: the
+point-to-plane system 3.0 → 1.6 ms).
 """
 
 from __future__ import annotations
@@ -47,8 +52,8 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from dvlo.data.calib import Calib
-from dvlo.geometry.projection import CylindricalGrid, cylindrical_index, cylindrical_pixels, project_to_image
-from dvlo.geometry.se3 import axis_angle_to_matrix, rotation_angle, rows_times, transform_points
+from dvlo.geometry.projection import CylindricalGrid, cylindrical_index, cylindrical_pixels_planar, project_planar
+from dvlo.geometry.se3 import axis_angle_to_matrix, rotation_angle
 
 
 @dataclass(frozen=True)
@@ -103,10 +108,10 @@ class AlignmentConfig:
 class AlignFrame:
     """What the alignment keeps of one frame: its scan, its grey pyramid, and its range image with normals."""
 
-    scan: Tensor  # [N, 3] LiDAR points
+    scan: Tensor  # [3, N] LiDAR points (planar)
     pyramid: list[Tensor] | None  # per level [3, H_l, W_l] (or [1, H_l, W_l] below the finest level); None: no image
-    grid_xyz: Tensor  # [H·W, 3] the point of each range-image pixel (row-major), NaN where empty
-    normals: Tensor  # [H·W, 3] unit normals, 0 where the neighbours do not give one (such pairs then weigh 0)
+    grid_xyz: Tensor  # [3, H·W] the point of each range-image pixel (row-major), NaN where empty
+    normals: Tensor  # [3, H·W] unit normals, 0 where the neighbours do not give one (such pairs then weigh 0)
     ranges: Tensor  # [H·W] the range of each pixel's point, NaN where empty
     depth_buffer: Tensor | None  # [H_z, W_z] nearest camera depth of the frame's points around each pixel (inf: none)
 
@@ -126,26 +131,26 @@ def grey_pyramid(image: np.ndarray, levels: int, first: int = 0) -> list[Tensor]
 
 
 def grid_normals(xyz: Tensor, step: tuple[int, int] = (1, 1), crease_ratio: float | None = None) -> Tensor:
-    """Normals of a range image `[H, W, 3]` (NaN where empty) from its neighbours `step` = (rows, columns) away:
+    """Normals of a planar range image `[3, H, W]` (NaN where empty) from its neighbours `step` = (rows, columns) away:
     the cross product of the azimuth difference (columns wrap) and the beam difference (rows do not). NaN at the top
     and bottom and across depth jumps, where a neighbour lies farther than 0.1·range + 0.5 m from the pixel's point.
     With `crease_ratio`, also NaN where the beam neighbours' distances differ by more than that factor (a crease).
     Why the step: with 2 cm of range noise, neighbours 0.2° apart give normals tilted by several degrees, and those
     tilts pin the pose along directions the scene does not constrain (a tunnel's or a highway's length)."""
     sh, sw = step
-    left, right = xyz.roll(sw, dims=1), xyz.roll(-sw, dims=1)
-    nan_rows = torch.full_like(xyz[:sh], float("nan"))
-    up, down = torch.cat((nan_rows, xyz[:-sh])), torch.cat((xyz[sh:], nan_rows))
-    limit = 0.1 * _norm(xyz)[..., None] + 0.5
+    left, right = xyz.roll(sw, dims=2), xyz.roll(-sw, dims=2)
+    nan_rows = torch.full_like(xyz[:, :sh], float("nan"))
+    up, down = torch.cat((nan_rows, xyz[:, :-sh]), 1), torch.cat((xyz[:, sh:], nan_rows), 1)
+    limit = 0.1 * _norm(xyz) + 0.5  # [H, W]
     far = torch.zeros_like(limit, dtype=torch.bool)
     for nb in (left, right, up, down):
-        far |= _norm(nb - xyz)[..., None] > limit
+        far |= _norm(nb - xyz) > limit
     if crease_ratio is not None:  # a crease: the beam above and the one below lie at very different distances
-        du, dd = _norm(up - xyz)[..., None], _norm(down - xyz)[..., None]
+        du, dd = _norm(up - xyz), _norm(down - xyz)
         far |= torch.maximum(du, dd) > crease_ratio * torch.minimum(du, dd)
-    n = torch.linalg.cross(right - left, down - up, dim=-1)
-    n = n / _norm(n)[..., None]
-    return torch.where(far | torch.isnan(n) | torch.isnan(xyz[..., :1]), torch.full_like(n, float("nan")), n)
+    n = _cross(right - left, down - up)
+    n = n / _norm(n)
+    return torch.where(far | torch.isnan(n) | torch.isnan(xyz[:1]), torch.full_like(n, float("nan")), n)
 
 
 def _level_projection(P: np.ndarray, level: int) -> np.ndarray:
@@ -156,10 +161,10 @@ def _level_projection(P: np.ndarray, level: int) -> np.ndarray:
 
 
 def _sample(maps: Tensor, uv: Tensor) -> Tensor:
-    """Bilinear samples of `maps` `[C, H, W]` at pixel coordinates `uv` `[N, 2]` -> `[N, C]` (border-clamped)."""
+    """Bilinear samples of `maps` `[C, H, W]` at pixel coordinates `uv` `[2, N]` -> `[C, N]` (border-clamped)."""
     h, w = maps.shape[-2:]
-    grid = torch.stack((2 * uv[:, 0] / (w - 1) - 1, 2 * uv[:, 1] / (h - 1) - 1), -1)  # align_corners=True
-    return F.grid_sample(maps[None], grid[None, None], align_corners=True, padding_mode="border")[0, :, 0].T
+    grid = torch.stack((2 * uv[0] / (w - 1) - 1, 2 * uv[1] / (h - 1) - 1), -1)  # [N, 2], align_corners=True
+    return F.grid_sample(maps[None], grid[None, None], align_corners=True, padding_mode="border")[0, :, 0]
 
 
 def _with_gradients(grey: Tensor) -> Tensor:
@@ -172,26 +177,32 @@ def _with_gradients(grey: Tensor) -> Tensor:
 
 def _inside(uv: Tensor, depth: Tensor, hw: tuple[int, int], min_depth: float, margin: float = 1.0) -> Tensor:
     h, w = hw
-    return ((depth > min_depth) & (uv[:, 0] >= margin) & (uv[:, 0] <= w - 1 - margin)
-            & (uv[:, 1] >= margin) & (uv[:, 1] <= h - 1 - margin))
+    u, v = uv
+    return (depth > min_depth) & (u >= margin) & (u <= w - 1 - margin) & (v >= margin) & (v <= h - 1 - margin)
 
 
 def _subset(p: Tensor, n: int, seed: int) -> Tensor:
-    """At most n rows of p, a fixed random choice."""
-    if len(p) <= n:
+    """At most n columns (points) of a planar p `[C, N]`, a fixed random choice."""
+    if p.shape[1] <= n:
         return p
-    return p[torch.randperm(len(p), generator=torch.Generator().manual_seed(seed))[:n]]
+    return p.index_select(1, torch.randperm(p.shape[1], generator=torch.Generator().manual_seed(seed))[:n])
 
 
 def _moved(T: Tensor, points: Tensor) -> Tensor:
-    """Points `[n, 3]` (float32) moved by the float64 pose T `[4, 4]`."""
-    return transform_points(T.float(), points)
+    """Planar points `[3, n]` (float32) moved by the float64 pose T `[4, 4]`."""
+    T = T.float()
+    return torch.addmm(T[:3, 3:], T[:3, :3], points)
 
 
 def _norm(x: Tensor) -> Tensor:
-    """|x| of 3-vectors `[..., 3]` -> `[...]`, as sqrt((x ⊙ x) @ 1): a product in place of a reduction over a 3-wide
-    axis, which does not vectorise (30 000 rows: 0.46 -> 0.11 ms, one thread). NaN stays NaN."""
-    return ((x * x) @ x.new_ones(3)).sqrt()
+    """|x| of planar 3-vectors `[3, ...]` -> `[...]`. NaN stays NaN."""
+    return (x * x).sum(0).sqrt()
+
+
+def _cross(a: Tensor, b: Tensor) -> Tensor:
+    """a × b of planar 3-vectors `[3, ...]` (`linalg.cross` wants the 3-wide axis last: 8000 points 128 µs, this
+    form 25 µs, one thread)."""
+    return torch.stack((a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]))
 
 
 def _huber(r: Tensor, delta: float) -> Tensor:
@@ -219,21 +230,28 @@ class DirectAligner:
 
     def frame(self, scan: np.ndarray, image: np.ndarray | None) -> AlignFrame:
         """One frame's alignment inputs, computed once: it is frame i of one step and frame i−1 of the next."""
-        p = torch.as_tensor(np.asarray(scan)[:, :3], dtype=torch.float32)
+        rows = torch.as_tensor(np.asarray(scan)[:, :3], dtype=torch.float32)  # [N, 3]
+        p = rows.T.contiguous()  # [3, N]
         pyramid = None if image is None else grey_pyramid(image, self.config.levels, self.config.finest_level)
-        index = cylindrical_index(p[None], torch.ones(1, len(p), dtype=torch.bool), self.grid)[0]  # [H, W]
-        xyz = torch.where((index >= 0)[..., None], p[index.clamp_min(0)], torch.full((*index.shape, 3), math.nan))
+        index = cylindrical_index(rows[None], torch.ones(1, len(rows), dtype=torch.bool), self.grid)[0]  # [H, W]
+        picked = p.index_select(1, index.view(-1).clamp_min(0)).view(3, *index.shape)  # [3, H, W]
+        xyz = torch.where(index >= 0, picked, math.nan)
         normals = grid_normals(xyz, self.config.normal_step, self.config.normal_crease_ratio).nan_to_num(0.0)
         zbuf = None
         if pyramid is not None and self.config.occlusion_ratio is not None:
             zbuf = self._depth_buffer(p, tuple(pyramid[self.config.occlusion_level].shape[-2:]))
-        return AlignFrame(p, pyramid, xyz.view(-1, 3), normals.view(-1, 3), _norm(xyz).view(-1), zbuf)
+        return AlignFrame(p, pyramid, xyz.view(3, -1), normals.view(3, -1), _norm(xyz).view(-1), zbuf)
+
+    def _project(self, X: Tensor, P: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Planar LiDAR points `[3, n]` through a level's P2 -> (u', v' `[2, n]`, depth `[n]`, camera xyz `[3, n]`)."""
+        uv, depth, cam = project_planar(X[None], P[None], self.Tr[None])
+        return uv[0], depth[0], cam[0]
 
     def _buffer_pixels(self, X: Tensor, hw: tuple[int, int]) -> tuple[Tensor, Tensor, Tensor]:
-        """Points `[n, 3]` (LiDAR) -> (row-major pixel `[n]` at the occlusion level, camera depth `[n]`, in view
+        """Points `[3, n]` (LiDAR) -> (row-major pixel `[n]` at the occlusion level, camera depth `[n]`, in view
         `[n]`)."""
-        uv, depth, _ = project_to_image(X, self.P[self.config.occlusion_level], self.Tr)
-        u, v = uv.round().long().unbind(-1)
+        uv, depth, _ = self._project(X, self.P[self.config.occlusion_level])
+        u, v = uv.round().long()
         ok = (depth > self.config.min_depth) & (u >= 0) & (u < hw[1]) & (v >= 0) & (v < hw[0])
         return (v * hw[1] + u) * ok, depth, ok
 
@@ -245,10 +263,10 @@ class DirectAligner:
         return -F.max_pool2d(-z.view(1, 1, *hw), k, 1, k // 2)[0, 0]  # a min filter
 
     def visible(self, X: Tensor, frame: AlignFrame) -> Tensor:
-        """Points `[n, 3]` in a frame's LiDAR coordinates -> `[n]` True unless hidden in that frame's image: farther
+        """Points `[3, n]` in a frame's LiDAR coordinates -> `[n]` True unless hidden in that frame's image: farther
         than `1 + occlusion_ratio` times the nearest depth in its depth buffer."""
         if frame.depth_buffer is None:
-            return torch.ones(len(X), dtype=torch.bool)
+            return torch.ones(X.shape[1], dtype=torch.bool)
         pix, depth, ok = self._buffer_pixels(X, tuple(frame.depth_buffer.shape))
         nearest = frame.depth_buffer.view(-1).index_select(0, pix)
         return ~ok | (depth <= nearest * (1.0 + self.config.occlusion_ratio))
@@ -262,17 +280,17 @@ class DirectAligner:
         cfg = self.config
         if cur.pyramid is None or prev.pyramid is None:
             return T
-        p = cur.scan  # [N, 3] LiDAR frame i
-        uv0, d0, _ = project_to_image(p, self.P[0], self.Tr)
-        p = p[_inside(uv0, d0, tuple(cur.pyramid[0].shape[-2:]), cfg.min_depth, margin=2.0)]
-        p = p[self.visible(p, cur)]
-        if len(p) < 50:  # nothing to align: a black image, or no point in front of the camera
+        p = cur.scan  # [3, N] LiDAR frame i
+        uv0, d0, _ = self._project(p, self.P[0])
+        p = p[:, _inside(uv0, d0, tuple(cur.pyramid[0].shape[-2:]), cfg.min_depth, margin=2.0)]
+        p = p[:, self.visible(p, cur)]
+        if p.shape[1] < 50:  # nothing to align: a black image, or no point in front of the camera
             return T
-        p = _subset(p, cfg.max_points, cfg.seed)  # [n, 3] the photometric points
-        if float(_sample(cur.pyramid[0][:1], project_to_image(p, self.P[0], self.Tr)[0]).std()) < 1e-3:
+        p = _subset(p, cfg.max_points, cfg.seed)  # [3, n] the photometric points
+        if float(_sample(cur.pyramid[0][:1], self._project(p, self.P[0])[0]).std()) < 1e-3:
             return T  # a black or flat image: nothing for the images to see
-        q = _subset(cur.scan, cfg.geometry_points, cfg.seed + 1)  # [m, 3] the LiDAR points, all around
-        x, xn = self._plane_points(cur, q)  # [m', 3] those of the point-to-plane term, their normals [m', 3] or None
+        q = _subset(cur.scan, cfg.geometry_points, cfg.seed + 1)  # [3, m] the LiDAR points, all around
+        x, xn = self._plane_points(cur, q)  # [3, m'] those of the point-to-plane term, their normals [3, m'] or None
 
         T_net = torch.as_tensor(T, dtype=torch.float64)  # poses stay float64; `_moved` applies them in float32
         accepted = self._kept(T_net, T_net, p, q, x, xn, cur, prev)  # [(Tk, a, b)] of the results kept
@@ -286,7 +304,7 @@ class DirectAligner:
             return T
         if len(accepted) > 1:  # compared over the points frame i−1's camera sees from every result
             seen = torch.stack([self.visible(_moved(Tk, p), prev) for Tk, _, _ in accepted]).all(0)
-            accepted.sort(key=lambda r: self._cost(r[0], r[1], r[2], p[seen], cur, prev))
+            accepted.sort(key=lambda r: self._cost(r[0], r[1], r[2], p[:, seen], cur, prev))
         return accepted[0][0].numpy()
 
     def _kept(self, T0, T_net, p, q, x, xn, cur: AlignFrame, prev: AlignFrame) -> list[tuple[Tensor, float, float]]:
@@ -302,8 +320,8 @@ class DirectAligner:
         Tk, a, b = T0.clone(), 1.0, 0.0
         for level in range(cfg.levels - 1, cfg.finest_level - 1, -1):  # coarse to fine
             P = self.P[level]
-            pl = p[self.visible(_moved(Tk, p), prev)]  # [n_l, 3] those frame i−1's camera sees too
-            template = _sample(cur.pyramid[level][:1], project_to_image(pl, P, self.Tr)[0])[:, 0]  # [n_l] I_i at p_k
+            pl = p[:, self.visible(_moved(Tk, p), prev)]  # [3, n_l] those frame i−1's camera sees too
+            template = _sample(cur.pyramid[level][:1], self._project(pl, P)[0])[0]  # [n_l] I_i at p_k
             for _ in range(cfg.iterations):
                 H, g = self._photometric_system(Tk, a, b, pl, template, prev.pyramid[level], P)
                 if cfg.geometry_weight > 0:
@@ -324,8 +342,8 @@ class DirectAligner:
         return Tk, a, b
 
     def _pixel(self, X: Tensor) -> Tensor:
-        """Row-major range-image pixel `[m]` of each point `[m, 3]`."""
-        v, u = cylindrical_pixels(X, self.grid)
+        """Row-major range-image pixel `[m]` of each point `[3, m]`."""
+        v, u = cylindrical_pixels_planar(X, self.grid)
         return v * self.grid.width + u
 
     def _plane_points(self, cur: AlignFrame, q: Tensor) -> tuple[Tensor, Tensor | None]:
@@ -337,10 +355,10 @@ class DirectAligner:
         cfg = self.config
         if cfg.geometry_normals == "target":
             return q, None
-        has = (cur.normals != 0).any(1) & ~cur.grid_xyz[:, 0].isnan()  # (an empty pixel may get a normal from its
+        has = (cur.normals != 0).any(0) & ~cur.grid_xyz[0].isnan()  # (an empty pixel may get a normal from its
         # neighbours; it has no point)
-        both = _subset(torch.cat((cur.grid_xyz[has], cur.normals[has]), 1), cfg.geometry_points, cfg.seed + 1)
-        return both[:, :3], both[:, 3:]
+        both = _subset(torch.cat((cur.grid_xyz[:, has], cur.normals[:, has])), cfg.geometry_points, cfg.seed + 1)
+        return both[:3], both[3:]
 
     def _along_motion(self, T0: Tensor, q: Tensor, qn: Tensor | None, prev: AlignFrame) -> Tensor:
         """The map `[6, 6]` applied to the point-to-plane system: identity but for the translation along the
@@ -375,7 +393,7 @@ class DirectAligner:
         was refused from the previous motion though it landed 4 mm from the truth) and, with the check on, does not
         raise the LiDAR range residual by more than `geometry_tolerance`."""
         cfg = self.config
-        p = p[self.visible(_moved(T0, p), prev) & self.visible(_moved(Tk, p), prev)]  # the same points for both
+        p = p[:, self.visible(_moved(T0, p), prev) & self.visible(_moved(Tk, p), prev)]  # the same points for both
         rise = 1.0 + (cfg.photometric_tolerance if cfg.geometry_weight > 0 else 0.0)
         if not self._cost(Tk, a, b, p, cur, prev) < rise * self._cost(T0, 1.0, 0.0, p, cur, prev):
             return False
@@ -399,50 +417,51 @@ class DirectAligner:
         """Gauss-Newton normal equations `[8, 8]`, `[8]` of the Huber photometric cost over (ω, ν, a, b), each
         residual in units of the Huber threshold."""
         cfg = self.config
-        X = _moved(Tk, p)  # [n, 3] frame i's points in LiDAR frame i−1
-        uv, depth, cam = project_to_image(X, P, self.Tr)
+        X = _moved(Tk, p)  # [3, n] frame i's points in LiDAR frame i−1
+        uv, depth, cam = self._project(X, P)
         ok = _inside(uv, depth, tuple(target.shape[-2:]), cfg.min_depth)
         keep = ok.nonzero().squeeze(1)  # [m]: one nonzero for all five (a boolean index computes its own)
-        s = _sample(target, uv).index_select(0, keep)  # [m, 3]: I, ∂I/∂u, ∂I/∂v of frame i−1
-        X, cam, uv, template = (t.index_select(0, keep) for t in (X, cam, uv, template))
-        r = (s[:, 0] - (a * template + b)) / cfg.huber
-        # ∂(u, v)/∂cam through the projection h = P[:, :3] · cam + P[:, 3]: rows (P_0 − u P_2) / h_2, (P_1 − v P_2) / h_2
-        h2 = cam @ P[2, :3] + P[2, 3]
-        du = (P[0, :3][None] - uv[:, 0:1] * P[2, :3][None]) / h2[:, None]  # [m, 3]
-        dv = (P[1, :3][None] - uv[:, 1:2] * P[2, :3][None]) / h2[:, None]
-        g_X = rows_times(s[:, 1:2] * du + s[:, 2:3] * dv, self.Tr[:3, :3].T)  # [m, 3] ∂I/∂X (LiDAR frame i−1)
+        s = _sample(target, uv).index_select(1, keep)  # [3, m]: I, ∂I/∂u, ∂I/∂v of frame i−1
+        X, cam, uv = (t.index_select(1, keep) for t in (X, cam, uv))
+        template = template.index_select(0, keep)
+        r = (s[0] - (a * template + b)) / cfg.huber
+        # ∂(u, v)/∂cam through the projection h = P[:, :3] · cam + P[:, 3]: (P_0 − u P_2) / h_2, (P_1 − v P_2) / h_2
+        h2 = P[2, :3] @ cam + P[2, 3]  # [m]
+        du = (P[0, :3, None] - uv[0] * P[2, :3, None]) / h2  # [3, m]
+        dv = (P[1, :3, None] - uv[1] * P[2, :3, None]) / h2
+        g_X = self.Tr[:3, :3].T @ (s[1] * du + s[2] * dv)  # [3, m] ∂I/∂X (LiDAR frame i−1)
         # X' = exp(ω) X + ν: ∂X/∂ω = −[X]×, so ∂I/∂ω = X × ∂I/∂X; ∂I/∂ν = ∂I/∂X
-        J = torch.cat((torch.linalg.cross(X, g_X, dim=1), g_X, -template[:, None], -torch.ones_like(r)[:, None]), 1)
-        Jw = J * (_huber_weights(r, 1.0) / cfg.huber)[:, None]
-        return (Jw.T @ J / cfg.huber).double(), (Jw.T @ r).double()
+        J = torch.cat((_cross(X, g_X), g_X, -template[None], -torch.ones_like(r)[None]))  # [8, m]
+        Jw = J * (_huber_weights(r, 1.0) / cfg.huber)
+        return (Jw @ J.T / cfg.huber).double(), (Jw @ r).double()
 
     def _point_to_plane(self, Tk, q, qn, prev: AlignFrame) -> tuple[Tensor, Tensor, Tensor]:
         """Points q of frame i moved by Tk, paired by projective association with frame i−1's range image:
-        (moved points `[m, 3]`, normals `[m, 3]`, residuals n · (X − y) `[m]` in units of the Huber threshold).
+        (moved points `[3, m]`, normals `[3, m]`, residuals n · (X − y) `[m]` in units of the Huber threshold).
         With q's own normals qn, n is the mean of both normals (Rusinkiewicz's symmetric objective, its Jacobian
         taken with n fixed): on a curved surface X and y lie on either side of one pair's tangent planes. On a
         simulated suburban drive from the true pose, the target's normals alone left 2.1 mdeg of pitch a frame,
         both 1.05 (with the crease check on in both)."""
         cfg = self.config
-        X = _moved(Tk, q)  # [m, 3]
+        X = _moved(Tk, q)  # [3, m]
         pix = self._pixel(X)
-        y, n = prev.grid_xyz.index_select(0, pix), prev.normals.index_select(0, pix)
-        d = X - y  # [m, 3]
-        ok = (_norm(d) < cfg.max_pair_distance) & (n != 0).any(1)  # empty pixels fail both (NaN, 0)
+        y, n = prev.grid_xyz.index_select(1, pix), prev.normals.index_select(1, pix)
+        d = X - y  # [3, m]
+        ok = (_norm(d) < cfg.max_pair_distance) & (n != 0).any(0)  # empty pixels fail both (NaN, 0)
         keep = ok.nonzero().squeeze(1)  # one nonzero for every selection below
-        X, d, n = X.index_select(0, keep), d.index_select(0, keep), n.index_select(0, keep)
+        X, d, n = X.index_select(1, keep), d.index_select(1, keep), n.index_select(1, keep)
         if qn is not None:
-            nx = rows_times(qn.index_select(0, keep), Tk[:3, :3].float())  # frame i's normals in frame i−1
-            n = n + torch.where(((nx * n).sum(1) < 0)[:, None], -nx, nx)
-            n = n / _norm(n).clamp_min(1e-12)[:, None]
-        return X, n, (d * n).sum(1) / cfg.geometry_huber
+            nx = Tk[:3, :3].float() @ qn.index_select(1, keep)  # frame i's normals in frame i−1
+            n = n + torch.where((nx * n).sum(0) < 0, -nx, nx)
+            n = n / _norm(n).clamp_min(1e-12)
+        return X, n, (d * n).sum(0) / cfg.geometry_huber
 
     def _geometric_system(self, Tk, q, qn, prev: AlignFrame) -> tuple[Tensor, Tensor]:
         """Normal equations `[6, 6]`, `[6]` of the Huber point-to-plane cost over (ω, ν)."""
         X, n, r = self._point_to_plane(Tk, q, qn, prev)
-        J = torch.cat((torch.linalg.cross(X, n, dim=1), n), 1) / self.config.geometry_huber  # ∂r/∂(ω, ν)
-        Jw = J * _huber_weights(r, 1.0)[:, None]
-        return (Jw.T @ J).double(), (Jw.T @ r).double()
+        J = torch.cat((_cross(X, n), n)) / self.config.geometry_huber  # [6, m] ∂r/∂(ω, ν)
+        Jw = J * _huber_weights(r, 1.0)
+        return (Jw @ J.T).double(), (Jw @ r).double()
 
     def _geometric_cost(self, Tk, q, qn, prev: AlignFrame) -> float:
         """The Huber point-to-plane cost (residuals in units of the threshold), summed over the pairs."""
@@ -454,11 +473,11 @@ class DirectAligner:
         cfg = self.config
         level = cfg.finest_level
         P = self.P[level]
-        template = _sample(cur.pyramid[level][:1], project_to_image(p, P, self.Tr)[0])[:, 0]
+        template = _sample(cur.pyramid[level][:1], self._project(p, P)[0])[0]
         target = prev.pyramid[level][:1]
-        uv, depth, _ = project_to_image(_moved(Tk, p), P, self.Tr)
+        uv, depth, _ = self._project(_moved(Tk, p), P)
         ok = _inside(uv, depth, tuple(target.shape[-2:]), cfg.min_depth)
-        hub = _huber(_sample(target, uv)[:, 0] - (a * template + b), cfg.huber)
+        hub = _huber(_sample(target, uv)[0] - (a * template + b), cfg.huber)
         out = cfg.huber * (1 - 0.5 * cfg.huber)  # the Huber loss of a residual of 1
         return float(torch.where(ok, hub, torch.full_like(hub, out)).mean())
 

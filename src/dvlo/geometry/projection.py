@@ -48,6 +48,12 @@ def cylindrical_pixels(xyz: Tensor, grid: CylindricalGrid) -> tuple[Tensor, Tens
     return _pixels(*coordinates(xyz), grid)
 
 
+def cylindrical_pixels_planar(xyz: Tensor, grid: CylindricalGrid) -> tuple[Tensor, Tensor]:
+    """`cylindrical_pixels` of planar points `[3, N]` (the direct alignment's layout), with no copy."""
+    x, y, z = xyz
+    return _pixels(x, y, z, (x * x + y * y + z * z).sqrt(), grid)
+
+
 def _pixels(x: Tensor, y: Tensor, z: Tensor, r: Tensor, grid: CylindricalGrid) -> tuple[Tensor, Tensor]:
     r = r.clamp_min(1e-8)
     # Column: u = floor((π − atan2(y, x)) / (2π/W)); forward (+x) lands at W/2. atan2 = −π gives u = W: wrap it.
