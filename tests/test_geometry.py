@@ -16,6 +16,7 @@ from dvlo.geometry import (
     compose_qt,
     cylindrical_index,
     cylindrical_pixels,
+    cylindrical_pixels_planar,
     fusion_mask,
     gather_to_grid,
     invert_qt,
@@ -167,6 +168,11 @@ def test_planar_coordinates_match_norm_and_keep_the_wrap():
     behind = torch.tensor([[-10.0, 0.0, 0.0], [-10.0, -1e-7, 0.0], [-10.0, 1e-7, 0.0]])
     _, u = cylindrical_pixels(behind, CylindricalGrid())
     assert set(u.tolist()) <= {0, 1799}
+    # the planar form (the direct alignment's) gives the same pixels, the wrap included
+    pts = torch.cat((xyz[0], behind))
+    planar = cylindrical_pixels_planar(pts.T.contiguous(), CylindricalGrid())
+    for a, b in zip(planar, cylindrical_pixels(pts, CylindricalGrid())):
+        assert torch.equal(a, b)
 
 
 def test_nearest_point_wins_deterministically():
