@@ -120,13 +120,13 @@ def grey_pyramid(image: np.ndarray, levels: int, first: int = 0) -> list[Tensor]
     """H×W×3 uint8 -> `levels` maps `[3, H_l, W_l]` (grey in [0, 1], ∂I/∂u, ∂I/∂v), level 0 the full image, 2×2
     means above; levels below `first` (not iterated) hold the grey image only, `[1, H_l, W_l]`. Computed once per
     frame: a frame's pyramid is the template of one step and the target of the next."""
-    rgb = torch.from_numpy(np.array(image, dtype=np.float32, copy=True))  # [H, W, 3]
-    grey = (rgb[..., 0] * 0.299 + rgb[..., 1] * 0.587 + rgb[..., 2] * 0.114) / 255.0  # [H, W]
-    greys = [grey]
+    # Planar channels first (a uint8 copy): the weighted sum over interleaved [H, W, 3] rows took twice as long.
+    r, g, b = torch.from_numpy(np.array(image, copy=True)).permute(2, 0, 1).float()  # [H, W] each (a writable copy)
+    greys = [(r * 0.299 + g * 0.587 + b * 0.114) / 255.0]  # [H, W]
     for _ in range(levels - 1):
         g = greys[-1]
-        h, w = g.shape[0] // 2 * 2, g.shape[1] // 2 * 2
-        greys.append(F.avg_pool2d(g[None, None, :h, :w], 2)[0, 0])
+        # The 2×2 mean as avg_pool2d sums it (the same bits), from four strided views: 6× faster on a 376×1241 image.
+        greys.append((g[0:-1:2, 0:-1:2] + g[0:-1:2, 1::2] + g[1::2, 0:-1:2] + g[1::2, 1::2]) / 4)
     return [_with_gradients(g) if l >= first else g[None] for l, g in enumerate(greys)]
 
 
@@ -142,12 +142,10 @@ def grid_normals(xyz: Tensor, step: tuple[int, int] = (1, 1), crease_ratio: floa
     nan_rows = torch.full_like(xyz[:, :sh], float("nan"))
     up, down = torch.cat((nan_rows, xyz[:, :-sh]), 1), torch.cat((xyz[:, sh:], nan_rows), 1)
     limit = 0.1 * _norm(xyz) + 0.5  # [H, W]
-    far = torch.zeros_like(limit, dtype=torch.bool)
-    for nb in (left, right, up, down):
-        far |= _norm(nb - xyz) > limit
+    d_left, d_right, d_up, d_down = (_norm(nb - xyz) for nb in (left, right, up, down))  # [H, W] each
+    far = (d_left > limit) | (d_right > limit) | (d_up > limit) | (d_down > limit)
     if crease_ratio is not None:  # a crease: the beam above and the one below lie at very different distances
-        du, dd = _norm(up - xyz), _norm(down - xyz)
-        far |= torch.maximum(du, dd) > crease_ratio * torch.minimum(du, dd)
+        far |= torch.maximum(d_up, d_down) > crease_ratio * torch.minimum(d_up, d_down)
     n = _cross(right - left, down - up)
     n = n / _norm(n)
     return torch.where(far | torch.isnan(n) | torch.isnan(xyz[:1]), torch.full_like(n, float("nan")), n)
