@@ -9,7 +9,7 @@ import pytest
 import torch
 from conftest import RAW_DATE, RAW_DRIVE
 
-from dvlo.direct_alignment import AlignmentConfig, DirectAligner, _subset, grid_normals
+from dvlo.direct_alignment import AlignmentConfig, DirectAligner, _subset, grey_pyramid, grid_normals
 from dvlo.sim import SimConfig, build_sequence
 from dvlo.sim.camera import kitti_calib
 from dvlo.sim.render import FrameRenderer
@@ -127,6 +127,18 @@ def test_grid_normals_of_a_wall_and_a_depth_jump():
     inner = n[1:-1, [1, 7]]  # rows 0 and 4 have no row above / below; columns next to the jump are cut
     assert np.allclose(np.abs(inner[..., 0]), 1.0, atol=1e-5) and np.allclose(inner[..., 1:], 0.0, atol=1e-5)
     assert np.isnan(n[:, 3:6]).all() and np.isnan(n[0]).all() and np.isnan(n[-1]).all()
+
+
+def test_grey_pyramid_levels_are_the_2x2_means_avg_pool2d_makes():
+    image = np.random.default_rng(0).integers(0, 255, (371, 1227, 3), dtype=np.uint8)  # odd sizes: edges cropped
+    levels = grey_pyramid(image, 5, first=1)
+    rgb = torch.as_tensor(image, dtype=torch.float32)
+    grey = (rgb[..., 0] * 0.299 + rgb[..., 1] * 0.587 + rgb[..., 2] * 0.114) / 255.0
+    assert torch.equal(levels[0][0], grey)
+    for below, level in zip(levels, levels[1:]):
+        g = below[0]
+        h, w = g.shape[0] // 2 * 2, g.shape[1] // 2 * 2
+        assert torch.equal(level[0], torch.nn.functional.avg_pool2d(g[None, None, :h, :w], 2)[0, 0])
 
 
 def _planar(points: np.ndarray) -> torch.Tensor:

@@ -120,9 +120,9 @@ def grey_pyramid(image: np.ndarray, levels: int, first: int = 0) -> list[Tensor]
     """H×W×3 uint8 -> `levels` maps `[3, H_l, W_l]` (grey in [0, 1], ∂I/∂u, ∂I/∂v), level 0 the full image, 2×2
     means above; levels below `first` (not iterated) hold the grey image only, `[1, H_l, W_l]`. Computed once per
     frame: a frame's pyramid is the template of one step and the target of the next."""
-    # Planar channels first (a uint8 copy): the weighted sum over interleaved [H, W, 3] rows took twice as long.
-    r, g, b = torch.from_numpy(np.array(image, copy=True)).permute(2, 0, 1).float()  # [H, W] each (a writable copy)
-    greys = [(r * 0.299 + g * 0.587 + b * 0.114) / 255.0]  # [H, W]
+    # Planar channels (of a writable copy): the weighted sum over interleaved [H, W, 3] rows took twice as long.
+    red, green, blue = torch.from_numpy(np.array(image, copy=True)).permute(2, 0, 1).float()  # [H, W] each
+    greys = [(red * 0.299 + green * 0.587 + blue * 0.114) / 255.0]  # [H, W]
     for _ in range(levels - 1):
         g = greys[-1]
         # The 2×2 mean as avg_pool2d sums it (the same bits), from four strided views: 6× faster on a 376×1241 image.
