@@ -39,7 +39,12 @@ def coordinates(xyz: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     vectorise (profiled, 115k points, one thread: atan2 2.1 ms strided vs 0.26 ms contiguous; the range 1.5 ms by
     `norm(dim=-1)` vs 0.2 ms). r is sqrt(x² + y² + z²), equal to `norm` within 1 ulp.
     """
-    x, y, z = xyz.movedim(-1, 0).contiguous()  # [..., N] each
+    return _planar_coordinates(xyz.movedim(-1, 0).contiguous())
+
+
+def _planar_coordinates(xyz: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """`coordinates` of planar points `[3, ..., N]`, which are planar already (no copy)."""
+    x, y, z = xyz  # [..., N] each
     return x, y, z, (x * x + y * y + z * z).sqrt()
 
 
@@ -50,8 +55,7 @@ def cylindrical_pixels(xyz: Tensor, grid: CylindricalGrid) -> tuple[Tensor, Tens
 
 def cylindrical_pixels_planar(xyz: Tensor, grid: CylindricalGrid) -> tuple[Tensor, Tensor]:
     """`cylindrical_pixels` of planar points `[3, N]` (the direct alignment's layout), with no copy."""
-    x, y, z = xyz
-    return _pixels(x, y, z, (x * x + y * y + z * z).sqrt(), grid)
+    return _pixels(*_planar_coordinates(xyz), grid)
 
 
 def _pixels(x: Tensor, y: Tensor, z: Tensor, r: Tensor, grid: CylindricalGrid) -> tuple[Tensor, Tensor]:

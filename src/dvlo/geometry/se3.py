@@ -126,8 +126,9 @@ def se3_inverse(T: Tensor) -> Tensor:
 def rows_times(x: Tensor, M: Tensor) -> Tensor:
     """x @ Mᵀ for rows x `[..., N, k]` and a small matrix M `[..., m, k]`, as (M @ xᵀ)ᵀ made contiguous.
 
-    The same numbers, each entry the same k-term dot product (with MKL: aligned poses bit-identical over 50
-    simulated frames), and faster on CPU for k = 3, where the row form's product with 3 columns does not vectorise.
+    The same numbers, each entry the same k-term dot product (with MKL: the direct alignment's poses were
+    bit-identical over 50 simulated frames when it still worked on rows), and faster on CPU for k = 3, where the
+    row form's product with 3 columns does not vectorise.
     Contiguous, because the elementwise ops after it keep a transposed layout, and row-wise work on that was slower
     than the copy.
     """
