@@ -36,9 +36,9 @@ def keep_freed_memory() -> bool:
     threshold (at most 32 MB, which the image branch's maps at the paper size exceed) with mmap and unmaps it on
     free, so such a tensor costs a page fault per 4 KiB page each time it is allocated. On the streaming step that
     was 1000-7000 faults a frame, depending on the heap's history, and `benchmarks/latency.py` ran the paper network
-    at 111-138 ms a frame where the same code ran 91-98 ms with this setting (README, latency). With both thresholds
-    at 1 GiB the freed blocks stay in the heap and the next frame reuses most of their pages. The RSS stays at its
-    peak instead of falling between frames. A process-wide setting: the `dvlo` command applies it unless
+    at 111-138 ms a frame where the same code ran 91-98 ms with this setting (docs/performance-log.md). With both
+    thresholds at 1 GiB the freed blocks stay in the heap and the next frame reuses most of their pages. The RSS
+    stays at its peak instead of falling between frames. A process-wide setting: the `dvlo` command applies it unless
     DVLO_KEEP_FREED_MEMORY=0; library users call it once. No effect (False) off glibc.
     """
     if os.environ.get("DVLO_KEEP_FREED_MEMORY", "1") == "0":

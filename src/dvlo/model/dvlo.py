@@ -148,7 +148,7 @@ class DVLO(nn.Module):
         pose is trained by the multi-level loss, so the early exit needs no retraining. The l0 refinement is a third
         of the paper network's CPU time (at 2 threads, 122 of 183 ms without it), but it is where a checkpoint
         that measures the motion gets most of its accuracy (`benchmarks/motion_probe.py` reports each level's
-        error; README, latency).
+        error; docs/performance-log.md, "Early exit at l1").
         """
         check_finest_level(finest_level)
         cost = self.cost_volume(f1[2], f2[2])  # cost volume at l2, no warp: [B, 64, H2, W2]

@@ -27,8 +27,8 @@ DEFAULT_STRIDES = (2, 1, 1, 1)
 class ConvBNReLU(nn.Sequential):
     """conv3x3 + BN + ReLU. In eval the BN is folded into the conv (W' = γ/σ · W, b' = β − γμ/σ), which also lets
     oneDNN run conv, bias and ReLU as one kernel: with channels-last input (see `ImagePyramid.forward`) the paper-size
-    image branch went from 25.0 to 17.9 ms on one CPU thread (alternated calls, README). A Sequential, so the
-    checkpoint keys stay `conv1.0.weight`, `conv1.1.running_mean`, ...
+    image branch went from 25.0 to 17.9 ms on one CPU thread (alternated calls, docs/performance-log.md). A
+    Sequential, so the checkpoint keys stay `conv1.0.weight`, `conv1.1.running_mean`, ...
     """
 
     def __init__(self, c_in: int, c_out: int, stride: int) -> None:

@@ -155,7 +155,7 @@ def channel_matmul(w: Tensor, x: Tensor) -> Tensor:
 
     `torch.matmul` of a matrix and a batch transposes both and copies x into rows first, and its backward
     reduces the broadcast matrix slowly: profiled in training, a fifth of the step's copies, and 2-5× the time
-    of `mm` (B = 1, the eval and flattened layouts) or `bmm` on the expanded matrix (benchmarks in README).
+    of `mm` (B = 1, the eval and flattened layouts) or `bmm` on the expanded matrix (docs/performance-log.md).
     """
     if x.shape[0] == 1:
         return torch.mm(w, x[0])[None]
