@@ -8,8 +8,8 @@ What it measures, per frame, batch 1, paper config (64×1800 grid, 384×1296 ima
 - `Odometry.step` (encode the new frame once + estimate against the kept previous encoding), median and p90 over
   the timed frames after warm-up, for the three local fusers (cluster = the paper's, attention, conv) and lidar-only;
 - KISS-ICP (`kiss_icp.kiss_icp.KissICP`, default config) on the same scans;
-- peak memory: the process's max RSS (resource.getrusage) after each run — cumulative, so later rows can only grow —
-  and on CUDA the peak allocated device memory;
+- peak memory: the process's max RSS (resource.getrusage) after each row's warm-up — cumulative, so later rows can
+  only grow — and on CUDA the peak allocated device memory during that warm-up;
 - the cluster network again with the early exit at l1 (`--finest-level 1`: no l0 refinement, a speed option);
 - the number of parameters per module;
 - the time spent inside the Local Fusers alone (all four levels, per frame, by forward hooks): process CPU time on
@@ -19,11 +19,14 @@ What it measures, per frame, batch 1, paper config (64×1800 grid, 384×1296 ima
 - beside the wall-clock latency, the process CPU time per frame (all threads summed), which a busy shared machine
   disturbs less than wall time (with 1 thread it is the latency on an idle core).
 The five real frames are replayed forwards and backwards (0 1 2 3 4 3 2 1 0 1 …) so consecutive frames stay
-neighbours. Timings on a shared machine are noisy: the table says which machine and how many torch threads, and
-each row's host steal (`dvlo.machine.cpu_counters`: the share of the machine's CPU time the hypervisor gave to other
-guests while the row ran; "-" off Linux). A row with much steal is slow for reasons outside the code. On CPU the
-header also gives a matmul's GFLOP/s on 1 thread and on the benchmark's threads (`dvlo.machine.thread_scaling`),
-measured before the rows: what a second thread is worth on the host at that moment.
+neighbours. Every DVLO row streams through its own `Odometry`, and the timed frames interleave those rows: each
+frame runs all of them back to back, starting one row later each frame, so that the host's drift falls on every
+row alike; each row's ratio to the first is the median of its per-frame ratios. KISS-ICP runs on its own after
+them. Timings on a shared machine are noisy: the table says which machine and how many torch threads, and the host
+steal during the timed frames (`dvlo.machine.cpu_counters`: the share of the machine's CPU time the hypervisor gave
+to other guests; "-" off Linux). Much steal makes a run slow for reasons outside the code. On CPU the header also
+gives a matmul's GFLOP/s on 1 thread and on the benchmark's threads (`dvlo.machine.thread_scaling`), measured
+before the rows: what a second thread is worth on the host at that moment.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import resource
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -59,38 +63,48 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)  # a CPU-GPU sync point: without it we would time the kernel launches only
 
 
-def time_dvlo(cfg, calib, scans, images, order, warmup, device, finest_level=0):
-    from dvlo.model import DVLO
-    from dvlo.odometry import Odometry
+class DvloRunner:
+    """One DVLO variant streaming through its own `Odometry` (its own weights, seed 0, and its kept encoding)."""
 
-    torch.manual_seed(0)
-    odo = Odometry(DVLO(cfg), calib, device, finest_level)
-    fusing = FuserClock(odo.model, device)
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(device)
-    times, cpu, fuse = [], [], []
-    for k, i in enumerate(order):
-        sync(device)
-        t0, c0 = time.perf_counter(), time.process_time()
-        odo.step(scans[i], images[i])
-        sync(device)
-        fuse_ms = fusing.take_ms()  # after the sync: CUDA events are complete
-        if k >= warmup:
-            times.append(time.perf_counter() - t0)
-            cpu.append(time.process_time() - c0)
-            fuse.append(fuse_ms)
-    gpu = torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else float("nan")
-    return np.array(times) * 1000.0, np.array(cpu) * 1000.0, np.array(fuse), gpu, odo.model
+    def __init__(self, name: str, cfg, calib, device: torch.device, finest_level: int = 0) -> None:
+        from dvlo.model import DVLO
+        from dvlo.odometry import Odometry
+
+        torch.manual_seed(0)
+        self.name, self.device = name, device
+        self.odo = Odometry(DVLO(cfg), calib, device, finest_level)
+        self.fusing = FuserClock(self.odo.model, device) if hasattr(self.odo.model, "local_fusers") else None
+
+    def step(self, scan: np.ndarray, image: np.ndarray) -> float:
+        """One streaming step; the ms spent inside the Local Fusers (NaN: none). The caller times the step."""
+        self.odo.step(scan, image)
+        sync(self.device)
+        return self.fusing.take_ms() if self.fusing else float("nan")  # after the sync: CUDA events are complete
+
+
+class KissRunner:
+    """KISS-ICP 1.3.0 with its default config (voxel size from max range 100 m), no de-skew, behind the same step."""
+
+    def __init__(self, name: str) -> None:
+        from kiss_icp.config import load_config
+        from kiss_icp.kiss_icp import KissICP
+
+        self.name, self.device = name, torch.device("cpu")
+        self.icp = KissICP(load_config(None))
+
+    def step(self, scan: np.ndarray, image: np.ndarray) -> float:
+        self.icp.register_frame(scan[:, :3].astype(np.float64), np.array([]))  # no per-point timestamps
+        return float("nan")
 
 
 class FuserClock:
-    """The time spent inside a model's Local Fusers (none: 0). CPU: process CPU time. CUDA: events recorded on the
+    """The time spent inside a model's Local Fusers. CPU: process CPU time. CUDA: events recorded on the
     stream, read after the caller's synchronisation, so the hooks add no synchronisation of their own."""
 
     def __init__(self, model, device) -> None:
         self.cuda = device.type == "cuda"
         self.spans: list[list] = []  # [start, end] of each fuser call since the last take_ms (fusers do not nest)
-        for fuser in getattr(model, "local_fusers", []):
+        for fuser in model.local_fusers:
             fuser.register_forward_pre_hook(self._enter)
             fuser.register_forward_hook(self._leave)
 
@@ -114,20 +128,43 @@ class FuserClock:
         return ms
 
 
-def time_kiss(scans, order, warmup):
-    from kiss_icp.config import load_config
-    from kiss_icp.kiss_icp import KissICP
+class Samples(NamedTuple):
+    wall: np.ndarray  # [frames] ms
+    cpu: np.ndarray  # [frames] process CPU ms, all threads
+    fuse: np.ndarray  # [frames] ms inside the Local Fusers (NaN: none)
+    rss: float  # MiB, the process's peak after this runner's warm-up (cumulative)
+    gpu: float  # MiB, peak allocated on the device during this runner's warm-up (NaN on CPU)
 
-    icp = KissICP(load_config(None))  # the default config (voxel size from max range 100 m)
-    times, cpu = [], []
-    for k, i in enumerate(order):
-        pts = scans[i][:, :3].astype(np.float64)
-        t0, c0 = time.perf_counter(), time.process_time()
-        icp.register_frame(pts, np.array([]))  # no per-point timestamps: no deskew
-        if k >= warmup:
-            times.append(time.perf_counter() - t0)
-            cpu.append(time.process_time() - c0)
-    return np.array(times) * 1000.0, np.array(cpu) * 1000.0
+
+def time_interleaved(runners, scans, images, order, warmup) -> dict[str, Samples]:
+    """Time every runner on the same frames, interleaved frame by frame.
+
+    The warm-up runs runner by runner, so that each one's memory is read after its own first frames. Then each
+    timed frame runs all runners back to back, starting one runner later each frame: a drift of the host's speed
+    falls on every runner alike. (Timed one after the other in blocks of frames, the cluster network, the first
+    row, took 153.0 ms a frame against 120.6 for attention on this project's AMD host; a loop alternating the two
+    a minute later gave 118.1 and 124.9.)
+    """
+    mem = {}
+    for r in runners:
+        cuda = r.device.type == "cuda"
+        if cuda:
+            torch.cuda.reset_peak_memory_stats(r.device)
+        for i in order[:warmup]:
+            r.step(scans[i], images[i])
+        mem[r.name] = (rss_mib(), torch.cuda.max_memory_allocated(r.device) / 2**20 if cuda else float("nan"))
+    runs = {r.name: ([], [], []) for r in runners}
+    for k, i in enumerate(order[warmup:]):
+        for j in range(len(runners)):
+            r = runners[(k + j) % len(runners)]
+            sync(r.device)
+            t0, c0 = time.perf_counter(), time.process_time()
+            fuse_ms = r.step(scans[i], images[i])
+            wall, cpu, fuse = runs[r.name]
+            wall.append(1000.0 * (time.perf_counter() - t0))
+            cpu.append(1000.0 * (time.process_time() - c0))
+            fuse.append(fuse_ms)
+    return {name: Samples(*map(np.array, runs[name]), *mem[name]) for name in runs}
 
 
 def param_table(model) -> list[tuple[str, int]]:
@@ -166,47 +203,45 @@ def main(argv: list[str] | None = None) -> None:
     base_rss = rss_mib()
     probe = thread_scaling(torch.get_num_threads()) if device.type == "cpu" else None
 
-    rows = []
-    models = {}
-    for name, changes, finest in [
-        (f"DVLO cluster ({args.config})", dict(local_fusion="cluster"), 0),
-        ("DVLO attention", dict(local_fusion="attention"), 0),
-        ("DVLO conv", dict(local_fusion="conv"), 0),
-        ("DVLO lidar-only", dict(modality="lidar-only"), 0),
-        ("DVLO cluster, exit at l1 (--finest-level 1)", dict(local_fusion="cluster"), 1),
-    ]:
-        cfg = PRESETS[args.config](**changes)
-        counters = cpu_counters()
-        ms, cpu, fuse, gpu, model = time_dvlo(cfg, drive.calib, scans, images, order, args.warmup, device, finest)
-        if not finest:  # the early exit runs the same model: no column of its own in the parameter table
-            models[name] = model
-        fuse_ms = np.median(fuse) if hasattr(model, "local_fusers") else float("nan")
-        rows.append((name, np.median(ms), np.percentile(ms, 90), np.median(cpu), fuse_ms, rss_mib(), gpu,
-                     steal_share(counters, cpu_counters())))
+    runners = [
+        DvloRunner(f"DVLO cluster ({args.config})", PRESETS[args.config](local_fusion="cluster"), drive.calib, device),
+        DvloRunner("DVLO attention", PRESETS[args.config](local_fusion="attention"), drive.calib, device),
+        DvloRunner("DVLO conv", PRESETS[args.config](local_fusion="conv"), drive.calib, device),
+        DvloRunner("DVLO lidar-only", PRESETS[args.config](modality="lidar-only"), drive.calib, device),
+        DvloRunner("DVLO cluster, exit at l1 (--finest-level 1)", PRESETS[args.config](local_fusion="cluster"),
+                   drive.calib, device, finest_level=1),
+    ]
     counters = cpu_counters()
-    ms, cpu = time_kiss(scans, order, args.warmup)
-    rows.append(("KISS-ICP (default config)", np.median(ms), np.percentile(ms, 90), np.median(cpu), float("nan"),
-                 rss_mib(), float("nan"), steal_share(counters, cpu_counters())))
+    dvlo = time_interleaved(runners, scans, images, order, args.warmup)
+    # KISS-ICP on its own afterwards, as it runs when deployed: between DVLO steps, whose working set is many times
+    # the last-level cache, its voxel map would be evicted every frame.
+    kiss = time_interleaved([KissRunner("KISS-ICP (default config)")], scans, images, order, args.warmup)
+    steal = steal_share(counters, cpu_counters())
+    base = dvlo[runners[0].name].wall
+    # the early exit runs the same model as the first row: no column of its own in the parameter table
+    models = {r.name: r.odo.model for r in runners[:4]}
 
     print(f"machine: {platform.machine()} {cpu_name()}, {torch.get_num_threads()} torch threads "
           f"of {__import__('os').cpu_count()} CPUs, device {device}"
           + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""))
-    print(f"torch {torch.__version__}; {args.frames} timed frames after {args.warmup} warm-up; "
-          f"{len(scans)} real frames of {DRIVE} replayed; scans of {min(len(s) for s in scans)}-"
+    print(f"torch {torch.__version__}; {args.frames} timed frames after {args.warmup} warm-up, the rows interleaved "
+          f"frame by frame; {len(scans)} real frames of {DRIVE} replayed; scans of {min(len(s) for s in scans)}-"
           f"{max(len(s) for s in scans)} points; process RSS before the models: {base_rss:.0f} MiB; malloc: "
-          + ("freed memory kept (keep_freed_memory)" if kept else "glibc's default thresholds"))
+          + ("freed memory kept (keep_freed_memory)" if kept else "glibc's default thresholds")
+          + f"; host steal during the timed frames: {format_steal(steal)}")
     if probe:
         print(probe)
     print()
-    print("| method | median ms/frame | p90 ms/frame | median CPU ms/frame | "
-          "Local Fusers ms/frame (CPU time; CUDA: events) | peak RSS MiB (cumulative) | peak GPU MiB | "
-          "host steal |")
+    print("| method | median ms/frame | p90 ms/frame | × the first row (median of per-frame ratios) | "
+          "median CPU ms/frame | Local Fusers ms/frame (CPU time; CUDA: events) | "
+          "peak RSS MiB (after its warm-up, cumulative) | peak GPU MiB (during its warm-up) |")
     print("|---|---|---|---|---|---|---|---|")
-    for name, med, p90, cpu_ms, fuse_ms, rss, gpu, steal in rows:
-        gpu_s = "-" if np.isnan(gpu) else f"{gpu:.0f}"
-        fuse_s = "-" if np.isnan(fuse_ms) else f"{fuse_ms:.1f}"
-        print(f"| {name} | {med:.1f} | {p90:.1f} | {cpu_ms:.1f} | {fuse_s} | {rss:.0f} | {gpu_s} | "
-              f"{format_steal(steal)} |")
+    for name, m in {**dvlo, **kiss}.items():
+        ratio = f"{np.median(m.wall / base):.3f}" if name in dvlo else "-"  # KISS-ICP's frames are not paired
+        fuse = np.median(m.fuse)
+        print(f"| {name} | {np.median(m.wall):.1f} | {np.percentile(m.wall, 90):.1f} | {ratio} | "
+              f"{np.median(m.cpu):.1f} | {'-' if np.isnan(fuse) else f'{fuse:.1f}'} | {m.rss:.0f} | "
+              f"{'-' if np.isnan(m.gpu) else f'{m.gpu:.0f}'} |")
     print()
     print("| module | cluster | attention | conv | lidar-only |")
     print("|---|---|---|---|---|")
