@@ -19,7 +19,9 @@ What it measures, per frame, batch 1, paper config (64×1800 grid, 384×1296 ima
 - beside the wall-clock latency, the process CPU time per frame (all threads summed), which a busy shared machine
   disturbs less than wall time (with 1 thread it is the latency on an idle core).
 The five real frames are replayed forwards and backwards (0 1 2 3 4 3 2 1 0 1 …) so consecutive frames stay
-neighbours. Every DVLO row streams through its own `Odometry`, and the timed frames interleave those rows: each
+neighbours. (At each reversal, every fourth frame, KISS-ICP's constant-velocity guess is two steps off: those frames
+took it 103-114 ms against 16-36 on the others, so its p90 says more about the replay than about KISS-ICP. DVLO
+has no motion prior.) Every DVLO row streams through its own `Odometry`, and the timed frames interleave those rows: each
 frame runs all of them back to back, starting one row later each frame, so that the host's drift falls on every
 row alike; each row's ratio to the first is the median of its per-frame ratios. KISS-ICP runs on its own after
 them. Timings on a shared machine are noisy: the table says which machine and how many torch threads, and the host
