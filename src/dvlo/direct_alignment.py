@@ -240,15 +240,15 @@ class DirectAligner:
             zbuf = self._depth_buffer(p, tuple(pyramid[self.config.occlusion_level].shape[-2:]))
         return AlignFrame(p, pyramid, xyz.view(3, -1), normals.view(3, -1), _norm(xyz).view(-1), zbuf)
 
-    def _project(self, X: Tensor, P: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Planar LiDAR points `[3, n]` through a level's P2 -> (u', v' `[2, n]`, depth `[n]`, camera xyz `[3, n]`)."""
-        uv, depth, cam = project_planar(X[None], P[None], self.Tr[None])
-        return uv[0], depth[0], cam[0]
+    def _project(self, X: Tensor, P: Tensor) -> tuple[Tensor, Tensor]:
+        """Planar LiDAR points `[3, n]` through a level's P2 -> (u', v' `[2, n]`, depth `[n]`)."""
+        uv, depth, _ = project_planar(X[None], P[None], self.Tr[None])
+        return uv[0], depth[0]
 
     def _buffer_pixels(self, X: Tensor, hw: tuple[int, int]) -> tuple[Tensor, Tensor, Tensor]:
         """Points `[3, n]` (LiDAR) -> (row-major pixel `[n]` at the occlusion level, camera depth `[n]`, in view
         `[n]`)."""
-        uv, depth, _ = self._project(X, self.P[self.config.occlusion_level])
+        uv, depth = self._project(X, self.P[self.config.occlusion_level])
         u, v = uv.round().long()
         ok = (depth > self.config.min_depth) & (u >= 0) & (u < hw[1]) & (v >= 0) & (v < hw[0])
         return (v * hw[1] + u) * ok, depth, ok
@@ -279,7 +279,7 @@ class DirectAligner:
         if cur.pyramid is None or prev.pyramid is None:
             return T
         p = cur.scan  # [3, N] LiDAR frame i
-        uv0, d0, _ = self._project(p, self.P[0])
+        uv0, d0 = self._project(p, self.P[0])
         p = p[:, _inside(uv0, d0, tuple(cur.pyramid[0].shape[-2:]), cfg.min_depth, margin=2.0)]
         p = p[:, self.visible(p, cur)]
         if p.shape[1] < 50:  # nothing to align: a black image, or no point in front of the camera
@@ -416,15 +416,14 @@ class DirectAligner:
         residual in units of the Huber threshold."""
         cfg = self.config
         X = _moved(Tk, p)  # [3, n] frame i's points in LiDAR frame i−1
-        uv, depth, cam = self._project(X, P)
+        uv, depth = self._project(X, P)
         ok = _inside(uv, depth, tuple(target.shape[-2:]), cfg.min_depth)
         keep = ok.nonzero().squeeze(1)  # [m]: one nonzero for all five (a boolean index computes its own)
         s = _sample(target, uv).index_select(1, keep)  # [3, m]: I, ∂I/∂u, ∂I/∂v of frame i−1
-        X, cam, uv = (t.index_select(1, keep) for t in (X, cam, uv))
-        template = template.index_select(0, keep)
+        X, uv = X.index_select(1, keep), uv.index_select(1, keep)
+        template, h2 = template.index_select(0, keep), depth.index_select(0, keep)  # h2: the depth, h's third row
         r = (s[0] - (a * template + b)) / cfg.huber
         # ∂(u, v)/∂cam through the projection h = P[:, :3] · cam + P[:, 3]: (P_0 − u P_2) / h_2, (P_1 − v P_2) / h_2
-        h2 = P[2, :3] @ cam + P[2, 3]  # [m]
         du = (P[0, :3, None] - uv[0] * P[2, :3, None]) / h2  # [3, m]
         dv = (P[1, :3, None] - uv[1] * P[2, :3, None]) / h2
         g_X = self.Tr[:3, :3].T @ (s[1] * du + s[2] * dv)  # [3, m] ∂I/∂X (LiDAR frame i−1)
@@ -473,7 +472,7 @@ class DirectAligner:
         P = self.P[level]
         template = _sample(cur.pyramid[level][:1], self._project(p, P)[0])[0]
         target = prev.pyramid[level][:1]
-        uv, depth, _ = self._project(_moved(Tk, p), P)
+        uv, depth = self._project(_moved(Tk, p), P)
         ok = _inside(uv, depth, tuple(target.shape[-2:]), cfg.min_depth)
         hub = _huber(_sample(target, uv)[0] - (a * template + b), cfg.huber)
         out = cfg.huber * (1 - 0.5 * cfg.huber)  # the Huber loss of a residual of 1
