@@ -7,7 +7,7 @@
 What it measures, per frame, batch 1, paper config (64×1800 grid, 384×1296 image):
 - `Odometry.step` (encode the new frame once + estimate against the kept previous encoding), median and p90 over
   the timed frames after warm-up, for the three local fusers (cluster = the paper's, attention, conv) and lidar-only;
-- KISS-ICP (`kiss_icp.kiss_icp.KissICP`, default config) on the same scans;
+- KISS-ICP (`dvlo.baselines.KissIcpOdometry`: KISS-ICP's default config, no de-skew) on the same scans;
 - peak memory: the process's max RSS (resource.getrusage) after each row's warm-up — cumulative, so later rows can
   only grow — and on CUDA the peak allocated device memory during that warm-up;
 - the cluster network again with the early exit at l1 (`--finest-level 1`: no l0 refinement, a speed option);
@@ -85,17 +85,17 @@ class DvloRunner:
 
 
 class KissRunner:
-    """KISS-ICP 1.3.0 with its default config (voxel size from max range 100 m), no de-skew, behind the same step."""
+    """KISS-ICP 1.3.0 as `dvlo odometry --method kiss-icp` runs it (`dvlo.baselines.KissIcpOdometry`: its default
+    config, voxel size from max range 100 m, no de-skew)."""
 
     def __init__(self, name: str) -> None:
-        from kiss_icp.config import load_config
-        from kiss_icp.kiss_icp import KissICP
+        from dvlo.baselines.kiss_icp import KissIcpOdometry
 
         self.name, self.device = name, torch.device("cpu")
-        self.icp = KissICP(load_config(None))
+        self.odo = KissIcpOdometry()
 
     def step(self, scan: np.ndarray, image: np.ndarray) -> float:
-        self.icp.register_frame(scan[:, :3].astype(np.float64), np.array([]))  # no per-point timestamps
+        self.odo.step(scan, image)
         return float("nan")
 
 
