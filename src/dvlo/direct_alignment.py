@@ -58,7 +58,7 @@ from dvlo.geometry.se3 import axis_angle_to_matrix, rotation_angle
 
 @dataclass(frozen=True)
 class AlignmentConfig:
-    """Direct alignment settings. Defaults chosen on validation sequences (MODEL_CARD, "Direct alignment")."""
+    """Direct alignment settings. Defaults chosen on validation sequences (docs/training-log.md, "Direct alignment")."""
 
     levels: int = 5  # grey pyramid levels, each half the size of the one below (4 misses 0.8 m errors, measured)
     finest_level: int = 1  # the finest level iterated (0 = full resolution)
