@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -12,14 +13,17 @@ from conftest import RAW_DATE, RAW_DRIVE
 from dvlo.direct_alignment import AlignmentConfig, DirectAligner, _subset, grey_pyramid, grid_normals
 from dvlo.sim import SimConfig, build_sequence
 from dvlo.sim.camera import kitti_calib
+from dvlo.sim.config import LidarConfig
 from dvlo.sim.render import FrameRenderer
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-def _frames(preset: str, seed: int, i: int):
+def _frames(preset: str, seed: int, i: int, lidar: LidarConfig | None = None):
     """Frames i−1 and i of a simulated sequence: ((scan, image) × 2, the true T(i) in the LiDAR frame)."""
     cfg = SimConfig.for_preset(preset, seed=seed, frames=i + 1)
+    if lidar is not None:
+        cfg = dataclasses.replace(cfg, lidar=lidar)
     r = FrameRenderer(build_sequence(cfg, "00"), cfg, 0)
     out = []
     for k in (i - 1, i):
@@ -116,6 +120,34 @@ def test_real_kitti_frames_converge_to_one_pose_near_the_oxts_motion(shared_data
     from_off = al.refine(_perturbed(T_oxts, np.array([0.3, 0.0, 0.0]), 0.0), cur, prev)
     assert _errors(from_off, from_oxts)[0] < 0.03
     assert _errors(from_off, T_oxts)[0] < 0.12
+
+
+def test_another_scanner_gets_its_own_range_image():
+    """A 32-beam scanner (+15° to −25°, 1024 firings a ring) on the HDL-64E's 64×1800 grid fills every other
+    column at most, so no range pixel has the neighbours a normal needs and the LiDAR term is off. On its own grid
+    (`lidar_grid`, `lidar_fov_deg`) the normals are there and the pose comes back in all six degrees."""
+    lidar = LidarConfig(beams=32, fov_up_deg=15.0, fov_down_deg=-25.0, layout="uniform", azimuth_steps=1024)
+    frames, T_true = _frames("urban", 1, 10, lidar)
+    own = AlignmentConfig(lidar_grid=(32, 1024), lidar_fov_deg=(15.0, -25.0))
+    scan = frames[1][0]
+
+    def normals(config: AlignmentConfig) -> int:
+        return int((DirectAligner(kitti_calib(), config).frame(scan, None).normals.abs().sum(0) > 0).sum())
+
+    assert normals(AlignmentConfig()) == 0
+    assert normals(own) > 0.1 * len(scan)
+    start = _perturbed(T_true, np.array([0.25, -0.15, 0.1]), -0.5)
+    t_err, r_err = _errors(_refine(frames, start, own), T_true)
+    assert t_err < 0.03 and r_err < 0.05, (t_err, r_err)
+
+
+def test_alignment_config_from_json():
+    cfg = AlignmentConfig.from_json('{"lidar_grid": [16, 1800], "lidar_fov_deg": [15, -15], "occlusion_ratio": null}')
+    assert cfg == AlignmentConfig(lidar_grid=(16, 1800), lidar_fov_deg=(15.0, -15.0), occlusion_ratio=None)
+    assert AlignmentConfig.from_json("{}") == AlignmentConfig()
+    for text in ('{"levelz": 4}', '{"normal_step": [1]}', '{"geometry_normals": "both"}', '{"lidar_grid": [1, 9]}'):
+        with pytest.raises(ValueError):
+            AlignmentConfig.from_json(text)
 
 
 def test_grid_normals_of_a_wall_and_a_depth_jump():

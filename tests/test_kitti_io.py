@@ -106,11 +106,14 @@ def test_inspect_prints_a_summary(sequence_root, run_cli):
 
 def test_odometry_cli_writes_one_pose_per_frame_and_evaluates(sequence_root, run_cli, tmp_path, one_thread):
     """`dvlo odometry` with the shipped checkpoint, with the early exit at l1 (a speed option), and with the direct
-    alignment (`--align`)."""
+    alignment (`--align`, and `--align-config` with other settings)."""
     import json
 
+    images_only = tmp_path / "images-only.json"
+    images_only.write_text('{"geometry_weight": 0.0}')
     trajectories = []
-    for name, options in (("l0", ["--finest-level", "0"]), ("l1", ["--finest-level", "1"]), ("align", ["--align"])):
+    for name, options in (("l0", ["--finest-level", "0"]), ("l1", ["--finest-level", "1"]), ("align", ["--align"]),
+                          ("align-config", ["--align-config", images_only])):
         out = tmp_path / name
         r = run_cli("odometry", "--data", sequence_root, "--sequence", "00", "--out", out, *options)
         assert r.code == 0, r.err
@@ -122,6 +125,15 @@ def test_odometry_cli_writes_one_pose_per_frame_and_evaluates(sequence_root, run
         trajectories.append(poses)
     assert not np.allclose(trajectories[0], trajectories[1])  # the l1 exit really skips the l0 refinement
     assert not np.allclose(trajectories[0], trajectories[2])  # the alignment really refines the poses
+    assert not np.allclose(trajectories[2], trajectories[3])  # --align-config's settings are the ones used
+    for text, problem in (("{\"levelz\": 4}", "unknown field 'levelz'"), ("[4]", "a JSON object"),
+                          ("{\"levels\": \"five\"}", "field levels: Input should be a valid integer"),
+                          ("{\"lidar_fov_deg\": [-15, 15]}", "top > bottom"), ("{", "not JSON")):
+        images_only.write_text(text)
+        r = run_cli("odometry", "--data", sequence_root, "--sequence", "00", "--out", tmp_path / "bad",
+                    "--align-config", images_only)
+        assert r.code == 2 and str(images_only) in r.err and problem in r.err, (text, r.err)
+        assert len(r.err.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
     r = run_cli("odometry", "--data", sequence_root, "--sequence", "00", "--out", tmp_path / "x", "--finest-level", 4)
     assert r.code == 2 and "--finest-level" in r.err
 

@@ -138,6 +138,12 @@ def test_bad_train_inputs(raw_root, tmp_path, run_cli):
                                tmp_path / "nope.json", "--out", tmp_path / "x"), "nope.json", "no such config")
     assert_clean_error(run_cli("train", "--data", raw_root, "--train", "00", "--out", tmp_path / "y", "--resume"),
                        "config.json", "nothing to resume")
+    bad = tmp_path / "bad.json"
+    for text, problem in (('{"grid_hw": [64, "wide"]}', "field grid_hw.1: Input should be a valid integer"),
+                          ('{"grid_hx": [64, 900]}', "field grid_hx: Extra inputs are not permitted")):
+        bad.write_text(text)  # the message names the wrong field (pydantic's own first line only counts errors)
+        assert_clean_error(run_cli("train", "--data", raw_root, "--train", "00", "--val", "01", "--config", bad,
+                                   "--out", tmp_path / "x"), "bad.json", problem)
     assert not (tmp_path / "x").exists()
 
 

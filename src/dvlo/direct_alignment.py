@@ -43,7 +43,7 @@ point-to-plane system 3.0 → 1.6 ms).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Literal
 
 import numpy as np
@@ -102,6 +102,36 @@ class AlignmentConfig:
     occlusion_level: int = 2  # the pyramid level of that depth buffer: a pixel covers 4×4 image pixels, about one
     # LiDAR row apart
     occlusion_window: int = 3  # the depth buffer's pixels look for the nearest point over this window
+    # The scanner's range image for the LiDAR terms: one row per beam, and the beams' vertical field of view
+    # (top, bottom). The defaults are the HDL-64E's (KITTI and the simulator); another scanner needs its own, e.g.
+    # a 16-beam unit spanning +15°..−15° at 0.2°: lidar_grid (16, 1800), lidar_fov_deg (15.0, −15.0).
+    lidar_grid: tuple[int, int] = (64, 1800)
+    lidar_fov_deg: tuple[float, float] = (2.0, -24.8)
+
+    def __post_init__(self) -> None:
+        if min(self.lidar_grid) < 2:
+            raise ValueError(f"lidar_grid must be at least 2×2 (rows, columns), got {self.lidar_grid}")
+        if not self.lidar_fov_deg[0] > self.lidar_fov_deg[1]:
+            raise ValueError(f"lidar_fov_deg must be (top, bottom) with top > bottom, got {self.lidar_fov_deg}")
+
+    @classmethod
+    def from_json(cls, text: str) -> "AlignmentConfig":
+        """A JSON object of some of the fields; the others keep their defaults. Raises ValueError (for a wrong type
+        or value a pydantic ValidationError, whose first field `dvlo.fileio.read_config_file` names)."""
+        import json
+
+        from pydantic import TypeAdapter
+
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"not JSON: {e.msg} at line {e.lineno}") from None
+        if not isinstance(data, dict):
+            raise ValueError("expected a JSON object of AlignmentConfig fields")
+        unknown = sorted(set(data) - {f.name for f in fields(cls)})
+        if unknown:
+            raise ValueError(f"unknown field {unknown[0]!r}")
+        return TypeAdapter(cls).validate_python(data)  # checks types, tuples' lengths, the Literal choices
 
 
 @dataclass(frozen=True)
@@ -223,7 +253,7 @@ class DirectAligner:
         self.Tr = torch.as_tensor(calib.Tr, dtype=torch.float32)
         self.P = [torch.as_tensor(_level_projection(calib.P2, l), dtype=torch.float32)
                   for l in range(self.config.levels)]
-        self.grid = CylindricalGrid()  # the HDL-64E's 64×1800 range image, for the LiDAR terms
+        self.grid = CylindricalGrid(*self.config.lidar_grid, *self.config.lidar_fov_deg)  # for the LiDAR terms
         self.refused = 0  # refinements refused so far (the input pose was handed back)
 
     def frame(self, scan: np.ndarray, image: np.ndarray | None) -> AlignFrame:

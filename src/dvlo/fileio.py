@@ -1,4 +1,5 @@
-"""Atomic writes: every output file appears whole or not at all."""
+"""Atomic writes: every output file appears whole or not at all. And reading inputs so that a bad file becomes a
+`DvloInputError` naming it."""
 
 from __future__ import annotations
 
@@ -6,8 +7,9 @@ import contextlib
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 
 def _read_umask() -> int:
@@ -27,6 +29,30 @@ def read_lines(path: Path, what: str) -> list[str]:
         return path.read_text().splitlines()
     except (OSError, UnicodeDecodeError) as e:
         raise DvloInputError(path, f"cannot read {what} ({e.__class__.__name__})") from None
+
+
+def read_config_file(path: Path, from_json: Callable[[str], Any], what: str) -> Any:
+    """`from_json` of a JSON file of config fields; a missing or invalid file becomes a DvloInputError naming it
+    and, for a pydantic validation error, its first wrong field."""
+    from dvlo.errors import DvloInputError
+
+    if not path.is_file():
+        raise DvloInputError(path, f"no such {what} config file")
+    try:
+        return from_json(path.read_text())
+    except UnicodeDecodeError:
+        raise DvloInputError(path, f"cannot read {what} config (UnicodeDecodeError)") from None
+    except ValueError as e:
+        raise DvloInputError(path, f"invalid {what} config: {_first_error(e)}") from None
+
+
+def _first_error(e: ValueError) -> str:
+    errors = getattr(e, "errors", None)  # pydantic.ValidationError, whose own first line only counts the errors
+    if callable(errors) and errors():
+        err = errors()[0]
+        msg = err["msg"].removeprefix("Value error, ")  # a validator's message names its field already
+        return f"field {'.'.join(map(str, err['loc']))}: {msg}" if err["loc"] else msg
+    return str(e).splitlines()[0]
 
 
 @contextlib.contextmanager

@@ -9,6 +9,7 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
@@ -19,6 +20,9 @@ from dvlo.errors import FrameError
 from dvlo.fileio import write_text_atomic
 from dvlo.machine import cpu_counters, machine_description, steal_share
 from dvlo.trajectory import write_kitti_poses
+
+if TYPE_CHECKING:  # torch stays unimported until an odometry is made
+    from dvlo.direct_alignment import AlignmentConfig
 
 
 @dataclass
@@ -54,19 +58,20 @@ LABELS = {"dvlo": "DVLO", "dvlo-align": "DVLO + direct alignment", "kiss-icp": "
 
 
 def make_odometry(method: str, calib: Calib, checkpoint: str | Path | None = None, device: str = "cpu",
-                  finest_level: int = 0, align: bool = False):
+                  finest_level: int = 0, align: bool = False, alignment: AlignmentConfig | None = None):
     """A streaming odometry with `.step(scan, image) -> 4x4 LiDAR pose in frame 0` (`finest_level` and
-    `align`, the direct image + LiDAR alignment of `dvlo.direct_alignment` with its default settings: DVLO only)."""
+    `align`, the direct image + LiDAR alignment of `dvlo.direct_alignment` with the settings `alignment`, None: its
+    defaults: DVLO only)."""
     if method == "kiss-icp":
         from dvlo.baselines.kiss_icp import KissIcpOdometry
 
         return KissIcpOdometry()
     if method == "dvlo":
-        from dvlo.odometry import Odometry
         from dvlo.direct_alignment import AlignmentConfig
+        from dvlo.odometry import Odometry
 
         return Odometry.from_checkpoint(checkpoint, calib=calib, device=device, finest_level=finest_level,
-                                        alignment=AlignmentConfig() if align else None)
+                                        alignment=(alignment or AlignmentConfig()) if align else None)
     raise ValueError(f"unknown method {method!r}")
 
 

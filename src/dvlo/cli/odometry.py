@@ -14,7 +14,9 @@ from dvlo.cli.app import app
     epilog=(
         "Examples:\n\n"
         "  dvlo odometry --data data/sim --sequence 09 --out out/odo\n\n"
-        "  dvlo odometry --data data/sim --sequence 09 --out out/kiss --method kiss-icp"
+        "  dvlo odometry --data data/sim --sequence 09 --out out/kiss --method kiss-icp\n\n"
+        "  dvlo odometry --data mine --sequence 00 --out out/mine --checkpoint runs/mine/best.pt "
+        "--align-config vlp16-align.json"
     ),
 )
 def odometry_cmd(
@@ -37,6 +39,12 @@ def odometry_cmd(
         help="DVLO: refine each pose by direct alignment of the camera images and LiDAR scans (dvlo.direct_alignment; "
         "not the paper's network; README, 'Direct alignment').",
     ),
+    align_config: Path = typer.Option(
+        None, "--align-config",
+        help="DVLO: settings of the direct alignment (implies --align), a JSON object of AlignmentConfig fields, "
+        "e.g. {\"lidar_grid\": [16, 1800], \"lidar_fov_deg\": [15.0, -15.0]} for a 16-beam scanner; the fields "
+        "left out keep their defaults.",
+    ),
 ) -> None:
     """Stream a sequence through the odometry, write DIR/XX.txt and DIR/timing.json, evaluate against GT."""
     from dvlo.data.kitti import KittiOdometrySequence
@@ -47,12 +55,19 @@ def odometry_cmd(
 
     if method not in ("dvlo", "kiss-icp"):
         raise DvloInputError(None, f"--method must be dvlo or kiss-icp, not {method!r}")
+    alignment = None
+    if align_config is not None:
+        from dvlo.direct_alignment import AlignmentConfig
+        from dvlo.fileio import read_config_file
+
+        alignment = read_config_file(align_config, AlignmentConfig.from_json, "alignment")
+        align = True
     seq = KittiOdometrySequence(data, sequence)  # load: validates the layout before any work
     if method == "dvlo" and checkpoint is None:
         from dvlo.checkpoint import shipped_checkpoint
 
         checkpoint = shipped_checkpoint()
-    odo = make_odometry(method, seq.calib, checkpoint, device, finest_level, align)
+    odo = make_odometry(method, seq.calib, checkpoint, device, finest_level, align, alignment)
     run = run_sequence(seq, odo, method, device, frames)  # run
     path = write_run(run, out)  # write poses
     timing = run.timing()

@@ -8,6 +8,7 @@ from typing import Any, Callable
 from pydantic import BaseModel, ConfigDict, Field
 
 from dvlo.errors import DvloInputError
+from dvlo.fileio import read_config_file
 
 from dvlo.data.pairs import AugmentConfig, PairingConfig
 
@@ -72,7 +73,4 @@ def resolve_config(spec: str, presets: dict[str, Callable[[], Any]], from_json: 
     path = Path(spec)
     if not path.is_file():
         raise DvloInputError(path, f"not a preset ({', '.join(presets)}) and no such config file")
-    try:
-        return from_json(path.read_text())
-    except ValueError as e:
-        raise DvloInputError(path, f"invalid {what} config: {str(e).splitlines()[0]}") from None
+    return read_config_file(path, from_json, what)
