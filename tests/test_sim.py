@@ -391,6 +391,23 @@ def test_bad_trajectory_line_is_a_clean_error(tmp_path, run_cli, shared_data):
     assert_clean_error(run_cli("simulate", "--out", out, "--trajectory", missing), str(missing))
 
 
+def test_another_scanner(tmp_path, run_cli):
+    """`--lidar-beams/--lidar-fov/--lidar-firings`: a 16-beam scanner over +15°..−15° with 900 firings a ring has its
+    beams evenly spread over that field (ends kept at the limits), at most 16 × 900 returns."""
+    r = run_cli("simulate", "--out", tmp_path / "vlp", "--frames", "1", "--lidar-beams", "16", "--lidar-fov", "15,-15",
+                "--lidar-firings", "900")
+    assert r.code == 0, r.err
+    scan = np.fromfile(tmp_path / "vlp/sequences/00/velodyne/000000.bin", np.float32).reshape(-1, 4)
+    elevation = np.degrees(np.arcsin(scan[:, 2] / np.linalg.norm(scan[:, :3], axis=1)))
+    assert elevation.min() >= -15.001 and elevation.max() <= 15.001
+    rings = np.unique(np.round((elevation + 15) / 2.0))  # beams 2° apart, each within ±0.1° (calibration pattern)
+    assert len(rings) == 16 and 0.5 * 16 * 900 < len(scan) <= 16 * 900
+    for fov in ("5", "-15,15", "15,-95"):
+        r = run_cli("simulate", "--out", tmp_path / "x", "--frames", "1", "--lidar-fov", fov)
+        assert r.code == 2 and "--lidar-fov" in r.err and "Traceback" not in r.err
+    assert not (tmp_path / "x").exists()
+
+
 def test_unknown_preset_is_refused(tmp_path, run_cli):
     r = run_cli("simulate", "--out", tmp_path / "x", "--preset", "moon")
     assert r.code == 2
