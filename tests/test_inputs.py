@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from dvlo.model import DVLOConfig
-from dvlo.model.inputs import batch_frames, range_image_inputs, resize_image, scaled_projection
+from dvlo.model.inputs import batch_frames, crop_note, range_image_inputs, resize_image, scaled_projection
 from test_kitti_io import CALIB
 
 
@@ -50,6 +50,16 @@ def test_small_config_sees_the_whole_image():
     full = batch_frames([scan], [image], CALIB, DVLOConfig.paper())
     assert full.image_hw[0].tolist() == [376, 1241]
     torch.testing.assert_close(full.P2[0].double(), torch.as_tensor(CALIB.P2), rtol=1e-6, atol=1e-4)
+
+
+def test_crop_note_says_when_and_how_much_of_a_larger_image_the_model_sees():
+    small = DVLOConfig.small()  # image_scale 0.5, image_hw 192×648
+    assert crop_note((376, 1241), small) is None and crop_note((375, 1242), small) is None  # KITTI fits whole
+    assert crop_note((720, 1280), DVLOConfig.paper()) is not None  # 720 rows > 384
+    note = crop_note((720, 1280), small)  # 360×640: 192 of its 360 rows
+    assert "360×640" in note and "top-left 192×640 (53 %)" in note, note
+    batch = batch_frames([np.ones((10, 3), np.float32)], [np.zeros((720, 1280, 3), np.uint8)], CALIB, small)
+    assert batch.image_hw[0].tolist() == [192, 640]  # what the note says the model sees
 
 
 def test_normalisation_table_gives_the_formula_exactly():

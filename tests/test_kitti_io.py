@@ -117,6 +117,7 @@ def test_odometry_cli_writes_one_pose_per_frame_and_evaluates(sequence_root, run
         out = tmp_path / name
         r = run_cli("odometry", "--data", sequence_root, "--sequence", "00", "--out", out, *options)
         assert r.code == 0, r.err
+        assert "note:" not in r.err  # the real 375×1242 images fit the small preset whole: no crop to report
         poses = read_kitti_poses(out / "00.txt")
         assert poses.shape == (5, 4, 4) and np.allclose(poses[0], np.eye(4))
         timing = json.loads((out / "timing.json").read_text())

@@ -99,6 +99,14 @@ def train_cmd(
                                      "threads": threads if threads is not None else cfg.threads,
                                      "data": str(data) if data is not None else cfg.data})
     trainer = Trainer(cfg, out, resume=resume, device=device)
+    if trainer.dist.is_main:
+        from dvlo.model.inputs import crop_note
+
+        seqs = {seq.dir: seq for seq in trainer.train_data.sequences + trainer.val_seqs}  # a sequence listed twice
+        for seq in seqs.values():
+            note = crop_note(seq.image_size, trainer.model_cfg)
+            if note is not None:
+                typer.echo(f"note: {seq.dir / 'image_2'}: {note}", err=True)
     result = trainer.fit()
     if trainer.dist.is_main:
         typer.echo(f"stopped after epoch {result['epoch']}, step {result['global_step']} ({result['stopped']}); "

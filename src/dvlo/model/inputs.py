@@ -106,6 +106,21 @@ def resize_image(x: Tensor, scale: float) -> Tensor:
                                            antialias=True)[0]
 
 
+def crop_note(image_hw: tuple[int, int], config: DVLOConfig) -> str | None:
+    """What a user should know when images of `image_hw` (H, W) do not fit the model's padded `image_hw` after its
+    `image_scale` resize: `batch_frames` crops the bottom and right (the calibration stays valid; points there are
+    not fusable). None when they fit."""
+    s = config.image_scale
+    h, w = round(image_hw[0] * s), round(image_hw[1] * s)  # as `resize_image` rounds
+    Hp, Wp = config.image_hw
+    if h <= Hp and w <= Wp:
+        return None
+    seen = min(h, Hp) * min(w, Wp) / (h * w)
+    return (f"images {image_hw[0]}×{image_hw[1]}, resized ×{s:g} to {h}×{w}, exceed the model's image_hw {Hp}×{Wp}: "
+            f"it sees their top-left {min(h, Hp)}×{min(w, Wp)} ({100 * seen:.0f} %); a model config with a smaller "
+            f"image_scale or a larger image_hw sees all of them")
+
+
 def batch_frames(
     scans: Sequence[np.ndarray | Tensor],
     images: Sequence[np.ndarray | Tensor] | None,
@@ -168,4 +183,4 @@ def range_image_inputs(frame: FrameBatch, config: DVLOConfig) -> GridInputs:
     return GridInputs(xyz, grid_valid, uv.reshape(B, H, W, 2), fusable.view(B, H, W))
 
 
-__all__ = ["FrameBatch", "GridInputs", "batch_frames", "normalise_image", "range_image_inputs"]
+__all__ = ["FrameBatch", "GridInputs", "batch_frames", "crop_note", "normalise_image", "range_image_inputs"]
