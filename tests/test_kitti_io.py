@@ -101,7 +101,12 @@ def test_inspect_prints_a_summary(sequence_root, run_cli):
     assert "path length      4.0 m" in r.out
     # The real scan fills about 73 % of the 64x1800 grid.
     fill = float(r.out.split("range-image fill")[1].split("%")[0])
-    assert 65 < fill < 80
+    assert 65 < fill < 80 and "% of 64x1800 pixels" in r.out
+    # On a model config's grid (the small preset's 32x900: every second beam and bin), and what its image_hw keeps.
+    r = run_cli("inspect", "--data", sequence_root, "--sequence", "00", "--config", "small")
+    assert r.code == 0, r.err
+    assert "% of 32x900 pixels" in r.out and "model input      the whole image" in r.out
+    assert float(r.out.split("range-image fill")[1].split("%")[0]) > fill  # fewer, larger pixels: fuller
 
 
 def test_odometry_cli_writes_one_pose_per_frame_and_evaluates(sequence_root, run_cli, tmp_path, one_thread):

@@ -11,7 +11,10 @@ from dvlo.cli.app import app
 
 @app.command(
     "inspect",
-    epilog="Example:  dvlo inspect --data data/sim --sequence 00",
+    epilog=(
+        "Examples:  dvlo inspect --data data/sim --sequence 00\n\n"
+        "  dvlo inspect --data mine --sequence 00 --config mine.json"
+    ),
 )
 def inspect_cmd(
     data: Path = typer.Option(..., "--data", help="KITTI odometry root (holds sequences/ and poses/)."),
@@ -19,9 +22,25 @@ def inspect_cmd(
     all_frames: bool = typer.Option(
         True, "--all-frames/--sample", help="Read every scan and image (default) or only the first, middle, last."
     ),
+    config: str = typer.Option(
+        None, "--config",
+        help="A model config (paper, small, or a JSON file): the range-image fill on its grid, and whether its "
+        "image_hw crops the images. Default: the HDL-64E's 64x1800 grid.",
+    ),
 ) -> None:
     """Validate a sequence (layout, calibration, every scan and image, frame counts) and print a summary."""
     from dvlo.data.inspect import inspect_sequence
 
-    summary = inspect_sequence(data, sequence, read_all=all_frames)
+    model_cfg = None
+    if config is not None:
+        from dvlo.train.trainer import resolve_model_config
+
+        model_cfg = resolve_model_config(config)
+    summary = inspect_sequence(data, sequence, read_all=all_frames,
+                               grid=None if model_cfg is None else model_cfg.grid)
     typer.echo(summary.format())
+    if model_cfg is not None:
+        from dvlo.model.inputs import crop_note
+
+        note = crop_note(summary.image_sizes[-1], model_cfg)
+        typer.echo(f"  model input      {'the whole image' if note is None else note}")

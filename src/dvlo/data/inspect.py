@@ -23,7 +23,8 @@ class SequenceSummary:
     image_sizes: list[tuple[int, int]]
     duration_s: float
     path_length_m: float | None
-    grid_fill: float  # share of 64x1800 pixels filled by the cylindrical projection, first frame
+    grid_fill: float  # share of the range image's pixels filled by the cylindrical projection, first frame
+    grid_hw: tuple[int, int]  # that range image's size
     in_image: float  # share of points of the first frame that are fusable (in front, inside image_2)
     calib_fx: float
     calib_baseline_m: float
@@ -33,6 +34,7 @@ class SequenceSummary:
         sizes = ", ".join(f"{h}x{w}" for h, w in self.image_sizes)
         length = "no ground truth" if self.path_length_m is None else f"{self.path_length_m:.1f} m"
         t = self.tr_translation
+        grid = f"{self.grid_hw[0]}x{self.grid_hw[1]}"
         return "\n".join(
             [
                 f"sequence {self.name} at {self.root}: OK",
@@ -40,7 +42,7 @@ class SequenceSummary:
                 f"  points per scan  min {self.points_min}, median {self.points_median:.0f}, max {self.points_max}",
                 f"  image size (HxW) {sizes}",
                 f"  path length      {length}",
-                f"  range-image fill {100 * self.grid_fill:.1f} % of 64x1800 pixels (frame 0)",
+                f"  range-image fill {100 * self.grid_fill:.1f} % of {grid} pixels (frame 0)",
                 f"  points in image  {100 * self.in_image:.1f} % fusable (frame 0)",
                 f"  calib            fx {self.calib_fx:.3f}, stereo baseline {self.calib_baseline_m:.4f} m, "
                 f"Tr translation ({t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}) m",
@@ -48,8 +50,11 @@ class SequenceSummary:
         )
 
 
-def inspect_sequence(root: str | Path, name: str, read_all: bool = True) -> SequenceSummary:
-    """Open the sequence (which checks layout, calibration and counts), then read its frames to check each one."""
+def inspect_sequence(root: str | Path, name: str, read_all: bool = True,
+                     grid: CylindricalGrid | None = None) -> SequenceSummary:
+    """Open the sequence (which checks layout, calibration and counts), then read its frames to check each one.
+    The range-image fill is on `grid` (None: the HDL-64E's 64×1800)."""
+    grid = grid if grid is not None else CylindricalGrid()
     import torch
 
     seq = KittiOdometrySequence(root, name)
@@ -61,7 +66,7 @@ def inspect_sequence(root: str | Path, name: str, read_all: bool = True) -> Sequ
         sizes.add(seq.image(i).shape[:2])
     scan0 = torch.from_numpy(seq.scan(0)[:, :3]).double()[None]
     valid = scan0.norm(dim=-1) > 0
-    fill = float((cylindrical_index(scan0, valid, CylindricalGrid()) >= 0).float().mean())
+    fill = float((cylindrical_index(scan0, valid, grid) >= 0).float().mean())
     uv, depth, cam = project_to_image(scan0[0], torch.from_numpy(seq.calib.P2), torch.from_numpy(seq.calib.Tr))
     in_image = float(fusion_mask(uv, depth, cam, seq.image(0).shape[:2], box=None).float().mean())
     length = None
@@ -79,6 +84,7 @@ def inspect_sequence(root: str | Path, name: str, read_all: bool = True) -> Sequ
         duration_s=float(seq.times[-1] - seq.times[0]),
         path_length_m=length,
         grid_fill=fill,
+        grid_hw=(grid.height, grid.width),
         in_image=in_image,
         calib_fx=float(seq.calib.P2[0, 0]),
         calib_baseline_m=float(-P1[0, 3] / P1[0, 0]) if P1[0, 0] else 0.0,
