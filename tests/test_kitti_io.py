@@ -77,6 +77,30 @@ def test_calib_frame_conversions_round_trip():
     np.testing.assert_allclose(CALIB.Tr_inv @ CALIB.Tr, np.eye(4), atol=1e-12)
 
 
+def test_single_camera_calib_projects_like_its_camera_and_round_trips(tmp_path):
+    """`Calib.single_camera(K, T)`: the calib.txt of a one-camera rig, read back as written, and a LiDAR point lands
+    where K·(T·p) puts it, through the same projection the network and `dvlo inspect` use."""
+    import torch
+
+    from dvlo.data.calib import write_calib
+    from dvlo.geometry import project_to_image
+
+    K = np.array([[600.0, 0, 640.5], [0, 600.0, 360.5], [0, 0, 1]])
+    T = np.array([[0.0, -1, 0, 0.05], [0, 0, -1, -0.1], [1, 0, 0, -0.3]])  # LiDAR x forward -> camera z forward
+    calib = Calib.single_camera(K, T)
+    write_calib(tmp_path / "calib.txt", calib)
+    back = read_calib(tmp_path / "calib.txt")
+    for k in ("P0", "P1", "P2", "P3", "Tr"):
+        np.testing.assert_allclose(getattr(back, k), getattr(calib, k), atol=1e-9)
+    p = np.array([10.0, 2.0, 0.5])
+    expect = K @ (T[:, :3] @ p + T[:, 3])
+    uv, depth, _ = project_to_image(torch.tensor(p[None]), torch.tensor(back.P2), torch.tensor(back.Tr))
+    np.testing.assert_allclose(uv[0].numpy(), expect[:2] / expect[2], atol=1e-6)
+    np.testing.assert_allclose(float(depth[0]), 9.7, atol=1e-9)  # 10 m ahead, the camera 0.3 m ahead of the LiDAR
+    with pytest.raises(ValueError):
+        Calib.single_camera(K[:2], T)
+
+
 def test_trajectory_files_round_trip(tmp_path):
     from scipy.spatial.transform import Rotation
 

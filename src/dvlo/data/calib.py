@@ -23,6 +23,22 @@ class Calib:
     P3: np.ndarray
     Tr: np.ndarray
 
+    @classmethod
+    def single_camera(cls, K: np.ndarray, T_lidar_to_camera: np.ndarray) -> "Calib":
+        """A rig of one rectified colour camera (intrinsics K, 3×3) and a LiDAR (its points to camera coordinates,
+        4×4 or 3×4). That camera is both camera 0 (the frame of the poses) and image_2 (what the network reads), so
+        P2 = [K | 0], P0, P1 and P3 repeat it (dvlo reads only P2; P1 gives no stereo baseline), and Tr is the
+        transform."""
+        K, T = np.asarray(K, dtype=np.float64), np.asarray(T_lidar_to_camera, dtype=np.float64)
+        if K.shape != (3, 3) or T.shape not in ((3, 4), (4, 4)):
+            raise ValueError(f"K must be 3×3 and T_lidar_to_camera 4×4 or 3×4, got {K.shape} and {T.shape}")
+        if not (np.isfinite(K).all() and np.isfinite(T).all()):
+            raise ValueError("K and T_lidar_to_camera must be finite")
+        Tr = np.eye(4)
+        Tr[:3] = T[:3]
+        P = np.hstack((K, np.zeros((3, 1))))
+        return cls(P.copy(), P.copy(), P.copy(), P.copy(), Tr)
+
     @property
     def Tr_inv(self) -> np.ndarray:
         # A general inverse, not [R^T, -R^T t]: KITTI's Tr is printed to ~7 digits and is not exactly rigid
