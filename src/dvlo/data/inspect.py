@@ -87,6 +87,6 @@ def inspect_sequence(root: str | Path, name: str, read_all: bool = True,
         grid_hw=(grid.height, grid.width),
         in_image=in_image,
         calib_fx=float(seq.calib.P2[0, 0]),
-        calib_baseline_m=float(-P1[0, 3] / P1[0, 0]) if P1[0, 0] else 0.0,
+        calib_baseline_m=float(-P1[0, 3] / P1[0, 0]) + 0.0 if P1[0, 0] else 0.0,  # + 0.0: one camera prints 0, not -0
         tr_translation=seq.calib.Tr[:3, 3],
     )
