@@ -54,8 +54,9 @@ def inspect_sequence(root: str | Path, name: str, read_all: bool = True,
                      grid: CylindricalGrid | None = None) -> SequenceSummary:
     """Open the sequence (which checks layout, calibration and counts), then read its frames to check each one.
     The range-image fill is on `grid` (None: the HDL-64E's 64×1800)."""
-    grid = grid if grid is not None else CylindricalGrid()
     import torch
+
+    grid = grid if grid is not None else CylindricalGrid()
 
     seq = KittiOdometrySequence(root, name)
     n = len(seq)
