@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import re
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
 from dvlo.cli.app import app
 from dvlo.errors import DvloInputError
+
+if TYPE_CHECKING:  # the simulator's imports stay lazy (command start-up)
+    from dvlo.sim.config import LidarConfig
 
 _SEQUENCE = re.compile(r"^[A-Za-z0-9_-]+$")
 
@@ -56,8 +61,6 @@ def simulate_cmd(
 ) -> None:
     """Simulate LiDAR + camera sequences in the exact KITTI odometry layout (an HDL-64E unless told another scanner,
     image_2, calib, poses)."""
-    import dataclasses
-
     from dvlo.sim import SimConfig, simulate
 
     names = [s.strip() for s in sequences.split(",") if s.strip()]
@@ -78,10 +81,8 @@ def simulate_cmd(
         typer.echo(f"contact sheet -> {preview}")
 
 
-def _scanner(lidar, beams: int, fov: str, firings: int):
+def _scanner(lidar: LidarConfig, beams: int, fov: str, firings: int) -> LidarConfig:
     """The HDL-64E of `lidar`, or another scanner: `beams` spread evenly over `fov` ("top,bottom" degrees)."""
-    import dataclasses
-
     try:
         up, down = (float(v) for v in fov.split(","))
     except ValueError:
