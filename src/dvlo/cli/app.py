@@ -16,6 +16,17 @@ app = typer.Typer(
 )
 
 
+def note_cropped_images(sequences, config) -> None:
+    """One stderr note for each distinct sequence (KittiOdometrySequence) whose images the model config
+    (DVLOConfig) crops (`dvlo.model.inputs.crop_note`); the run goes on."""
+    from dvlo.model.inputs import crop_note
+
+    for seq in {seq.dir: seq for seq in sequences}.values():  # a sequence listed twice gets one note
+        note = crop_note(seq.image_size, config)
+        if note is not None:
+            typer.echo(f"note: {seq.dir / 'image_2'}: {note}", err=True)
+
+
 def _version(value: bool) -> None:
     if value:
         from dvlo import __version__

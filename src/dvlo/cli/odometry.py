@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from dvlo.cli.app import app
+from dvlo.cli.app import app, note_cropped_images
 
 
 @app.command(
@@ -69,11 +69,7 @@ def odometry_cmd(
         checkpoint = shipped_checkpoint()
     odo = make_odometry(method, seq.calib, checkpoint, device, finest_level, align, alignment)
     if method == "dvlo":
-        from dvlo.model.inputs import crop_note
-
-        note = crop_note(seq.image_size, odo.config)
-        if note is not None:
-            typer.echo(f"note: {seq.dir / 'image_2'}: {note}", err=True)
+        note_cropped_images([seq], odo.config)
     run = run_sequence(seq, odo, method, device, frames)  # run
     path = write_run(run, out)  # write poses
     timing = run.timing()

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from dvlo.cli.app import app
+from dvlo.cli.app import app, note_cropped_images
 
 
 def parse_sequences(text: str) -> list[str]:
@@ -100,13 +100,7 @@ def train_cmd(
                                      "data": str(data) if data is not None else cfg.data})
     trainer = Trainer(cfg, out, resume=resume, device=device)
     if trainer.dist.is_main:
-        from dvlo.model.inputs import crop_note
-
-        seqs = {seq.dir: seq for seq in trainer.train_data.sequences + trainer.val_seqs}  # a sequence listed twice
-        for seq in seqs.values():
-            note = crop_note(seq.image_size, trainer.model_cfg)
-            if note is not None:
-                typer.echo(f"note: {seq.dir / 'image_2'}: {note}", err=True)
+        note_cropped_images(trainer.train_data.sequences + trainer.val_seqs, trainer.model_cfg)
     result = trainer.fit()
     if trainer.dist.is_main:
         typer.echo(f"stopped after epoch {result['epoch']}, step {result['global_step']} ({result['stopped']}); "
