@@ -223,3 +223,18 @@ def test_pose_that_is_not_a_rotation(run_cli, tmp_path):
     r = run_cli("evaluate", "--gt", tmp_path / "gt.txt", "--est", tmp_path / "est.txt", "--out", out)
     assert_clean_error(r, str(tmp_path / "est.txt"), "pose 5", "not a rotation")
     assert_nothing_written(out)
+
+
+def test_usage_errors_are_one_line(run_cli):
+    """Click's usage errors (an unknown option, a missing or badly typed value) follow the bad-input contract too:
+    one line naming the command, exit 2. Help, the version and a bare `dvlo` still print as usual."""
+    assert_clean_error(run_cli("train", "--bogus"), "dvlo train: error:", "--bogus", "'dvlo train --help'")
+    assert_clean_error(run_cli("odometry", "--sequence", "00"), "dvlo odometry: error:", "--data")
+    assert_clean_error(run_cli("simulate", "--frames", "ten"), "dvlo simulate: error:", "--frames")
+    assert_clean_error(run_cli("fly"), "dvlo: error:", "fly")
+    r = run_cli("--version")
+    assert r.code == 0 and r.out.startswith("dvlo ")
+    r = run_cli("evaluate", "--help")
+    assert r.code == 0 and "Usage: dvlo evaluate" in r.out
+    r = run_cli()
+    assert "Usage: dvlo" in r.out + r.err and "Traceback" not in r.err

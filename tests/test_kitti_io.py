@@ -164,8 +164,8 @@ def test_odometry_cli_writes_one_pose_per_frame_and_evaluates(sequence_root, run
                     "--align-config", images_only)
         assert r.code == 2 and str(images_only) in r.err and problem in r.err, (text, r.err)
         assert len(r.err.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
-    r = run_cli("odometry", "--data", sequence_root, "--sequence", "00", "--out", tmp_path / "x", "--finest-level", 4)
-    assert r.code == 2 and "--finest-level" in r.err
+    assert_clean_error(run_cli("odometry", "--data", sequence_root, "--sequence", "00", "--out", tmp_path / "x",
+                               "--finest-level", 4), "--finest-level")
 
 
 def test_host_steal_from_proc_stat(tmp_path):

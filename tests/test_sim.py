@@ -403,15 +403,13 @@ def test_another_scanner(tmp_path, run_cli):
     rings = np.unique(np.round((elevation + 15) / 2.0))  # beams 2° apart, each within ±0.1° (calibration pattern)
     assert len(rings) == 16 and 0.5 * 16 * 900 < len(scan) <= 16 * 900
     for fov in ("5", "-15,15", "15,-95"):
-        r = run_cli("simulate", "--out", tmp_path / "x", "--frames", "1", "--lidar-fov", fov)
-        assert r.code == 2 and "--lidar-fov" in r.err and "Traceback" not in r.err
+        assert_clean_error(run_cli("simulate", "--out", tmp_path / "x", "--frames", "1", "--lidar-fov", fov),
+                           "dvlo simulate: error:", "--lidar-fov")
     assert not (tmp_path / "x").exists()
 
 
 def test_unknown_preset_is_refused(tmp_path, run_cli):
-    r = run_cli("simulate", "--out", tmp_path / "x", "--preset", "moon")
-    assert r.code == 2
-    assert "moon" in r.err and "Traceback" not in r.err
+    assert_clean_error(run_cli("simulate", "--out", tmp_path / "x", "--preset", "moon"), "moon")
     assert not (tmp_path / "x").exists()
 
 

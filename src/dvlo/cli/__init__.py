@@ -23,10 +23,36 @@ from dvlo.cli import train as _train  # noqa: E402,F401
 from dvlo.cli import demo as _demo  # noqa: E402,F401
 
 
+try:  # typer 0.2x carries its own copy of click; older typers use the click package
+    from typer._click import exceptions as click_errors
+except ImportError:  # pragma: no cover - depends on the installed typer
+    from click import exceptions as click_errors
+
+
+def _fail(message: str, code: int = 2) -> None:
+    print(message, file=sys.stderr)
+    sys.exit(code)
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Entry point: typer handles usage errors itself (exit 2); bad input becomes one line on stderr, exit 2."""
+    """Entry point: bad input and usage errors (an unknown option, a bad value) become one line on stderr, exit 2.
+
+    Click would print a usage block, a hint and the error on three lines; here the line names the command and says
+    where the help is. `dvlo` alone still prints the help.
+    """
     try:
-        app(args=argv, prog_name="dvlo")
+        code = app(args=argv, prog_name="dvlo", standalone_mode=False)
     except DvloInputError as e:
-        print(f"dvlo: error: {e}", file=sys.stderr)
-        sys.exit(2)
+        _fail(f"dvlo: error: {e}")
+    except getattr(click_errors, "NoArgsIsHelpError", ()) as e:  # click >= 8.2 raises for a bare `dvlo`
+        e.show()
+        sys.exit(e.exit_code)
+    except click_errors.UsageError as e:
+        command = e.ctx.command_path if e.ctx is not None else "dvlo"
+        _fail(f"{command}: error: {e.format_message()} ('{command} --help' lists the options)", e.exit_code)
+    except click_errors.ClickException as e:
+        _fail(f"dvlo: error: {e.format_message()}", e.exit_code)
+    except click_errors.Abort:  # Ctrl-D at a prompt
+        _fail("Aborted!", 1)
+    if isinstance(code, int) and code:  # typer.Exit(code) or Ctrl-C (130), returned outside standalone mode
+        sys.exit(code)
