@@ -11,6 +11,9 @@ What it measures, per frame, batch 1, paper config (64×1800 grid, 384×1296 ima
 - peak memory: the process's max RSS (resource.getrusage) after each row's warm-up — cumulative, so later rows can
   only grow — and on CUDA the peak allocated device memory during that warm-up;
 - the cluster network again with the early exit at l1 (`--finest-level 1`: no l0 refinement, a speed option);
+- the work in matrix products and convolutions per frame (GFLOP, torch's FlopCounterMode, one more frame after
+  the timed ones) and, on CPU, the time that work alone would take at the host probe's matmul rate: a floor under
+  the latency that no removal of overhead can pass without changing the network;
 - the number of parameters per module;
 - the time spent inside the Local Fusers alone (all four levels, per frame, by forward hooks): process CPU time on
   CPU, CUDA events on CUDA (they do not synchronise, so the frame's own latency is timed as without the hooks).
@@ -169,6 +172,18 @@ def time_interleaved(runners, scans, images, order, warmup) -> dict[str, Samples
     return {name: Samples(*map(np.array, runs[name]), *mem[name]) for name in runs}
 
 
+def dense_gflop(runner: DvloRunner, scan: np.ndarray, image: np.ndarray) -> float:
+    """GFLOP of one streaming step spent in matrix products and convolutions (torch's FlopCounterMode: mm, addmm,
+    bmm, convolution, attention), the part of the work that a matmul's rate bounds. Gathers, top-K, softmax and
+    the other elementwise ops are not counted, so the floor it gives is a lower bound."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with counter:
+        runner.step(scan, image)
+    return counter.get_total_flops() / 1e9
+
+
 def param_table(model) -> list[tuple[str, int]]:
     return [(name, sum(p.numel() for p in child.parameters())) for name, child in model.named_children()]
 
@@ -220,6 +235,8 @@ def main(argv: list[str] | None = None) -> None:
     kiss = time_interleaved([KissRunner("KISS-ICP (default config)")], scans, images, order, args.warmup)
     steal = steal_share(counters, cpu_counters())
     base = dvlo[runners[0].name].wall
+    after = replay(len(order) + 1, len(scans))[-1]  # the frame that follows the timed ones in each stream
+    gflop = {r.name: dense_gflop(r, scans[after], images[after]) for r in runners}
     # the early exit runs the same model as the first row: no column of its own in the parameter table
     models = {r.name: r.odo.model for r in runners[:4]}
 
@@ -244,6 +261,16 @@ def main(argv: list[str] | None = None) -> None:
         print(f"| {name} | {np.median(m.wall):.1f} | {np.percentile(m.wall, 90):.1f} | {ratio} | "
               f"{np.median(m.cpu):.1f} | {'-' if np.isnan(fuse) else f'{fuse:.1f}'} | {m.rss:.0f} | "
               f"{'-' if np.isnan(m.gpu) else f'{m.gpu:.0f}'} |")
+    print()
+    # The floor: the dense work alone, at the probe's rate for a large square matmul on the benchmark's threads
+    # (the network's products are thinner, [13k, 128] x [128, 64] at l0, and ran at 0.6-0.7 of it on one thread).
+    print("| method | GFLOP/frame in matrix products and convolutions | that work at the probe's rate, ms "
+          "(a floor) | median ms/frame ÷ floor |")
+    print("|---|---|---|---|")
+    for name, g in gflop.items():
+        floor = 1000.0 * g / probe.many if probe else float("nan")
+        cells = ("-", "-") if not probe else (f"{floor:.1f}", f"{np.median(dvlo[name].wall) / floor:.1f}")
+        print(f"| {name} | {g:.2f} | {cells[0]} | {cells[1]} |")
     print()
     print("| module | cluster | attention | conv | lidar-only |")
     print("|---|---|---|---|---|")

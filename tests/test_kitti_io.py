@@ -197,10 +197,12 @@ def test_thread_scaling_probe_restores_the_thread_count():
     try:
         assert 0.1 < matmul_gflops(1, n=256, repeats=2) < 1e5  # GFLOP/s of one core: finite and plausible
         assert torch.get_num_threads() == 2
-        line = thread_scaling(2)
-        assert torch.get_num_threads() == 2
+        probe = thread_scaling(2)
+        assert torch.get_num_threads() == 2 and probe.threads == 2 and probe.one > 0 and probe.many > 0
+        line = str(probe)
         assert re.fullmatch(r"host probe: .* \d+ GFLOP/s on 1 thread and \d+ on 2 \(×\d+\.\d\d\)", line), line
-        assert thread_scaling(1).endswith("GFLOP/s on 1 thread")
+        one = thread_scaling(1)
+        assert str(one).endswith("GFLOP/s on 1 thread") and one.many == one.one
     finally:
         torch.set_num_threads(before)
 

@@ -48,3 +48,26 @@ def test_interleaved_timing_rotates_the_runners_and_keeps_each_stream_in_order()
         assert (s.wall >= 0).all() and np.isnan(s.gpu) and s.rss > 0
     np.testing.assert_array_equal(samples["b"].fuse, np.full(6, 2.0))
     assert np.isnan(samples["c"].fuse).all()
+
+
+def test_dense_gflop_counts_the_products_of_one_step():
+    """The floor's numerator: the matrix products and convolutions of one streaming step, which the early exit at l1
+    and the LiDAR-only network reduce (their l0 refinement and image branch are not run)."""
+    from dvlo.data.kitti import read_image, read_scan
+    from dvlo.data.kitti_raw import KittiRawDrive
+    from dvlo.model.config import PRESETS
+
+    drive = KittiRawDrive(latency.RAW_DATE, latency.DRIVE)
+    scans = [read_scan(p) for p in drive.scan_paths[:3]]
+    images = [read_image(p) for p in drive.image_paths[:3]]
+    cpu = torch.device("cpu")
+    runners = [latency.DvloRunner("full", PRESETS["small"](), drive.calib, cpu),
+               latency.DvloRunner("l1", PRESETS["small"](), drive.calib, cpu, finest_level=1),
+               latency.DvloRunner("lidar", PRESETS["small"](modality="lidar-only"), drive.calib, cpu)]
+    gflop = {}
+    for r in runners:
+        r.step(scans[0], images[0])  # the first frame has no pair: the count is of a frame that estimates a pose
+        gflop[r.name] = latency.dense_gflop(r, scans[1], images[1])
+    assert 0.05 < gflop["full"] < 5.0, gflop  # the small preset: a few hundred MFLOP a frame
+    assert gflop["l1"] < gflop["full"] and gflop["lidar"] < gflop["full"], gflop
+    assert len(runners[0].odo.poses) == 2  # the counted step is a real step of the stream

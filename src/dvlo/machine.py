@@ -7,6 +7,7 @@ import ctypes.util
 import os
 import platform
 from pathlib import Path
+from typing import NamedTuple
 
 # glibc mallopt parameters (malloc.h)
 _M_TRIM_THRESHOLD = -1
@@ -80,14 +81,24 @@ def matmul_gflops(threads: int, n: int = 1024, repeats: int = 10) -> float:
     return 2.0 * n**3 / best / 1e9
 
 
-def thread_scaling(threads: int) -> str:
-    """One line for a benchmark header: the matmul probe on 1 and on `threads` threads, and their ratio."""
+class ThreadProbe(NamedTuple):
+    """The matmul probe's GFLOP/s on 1 thread and on `threads` threads; str() is a benchmark header's line."""
+
+    one: float
+    many: float  # on `threads` threads (the same as `one` for 1 thread)
+    threads: int
+
+    def __str__(self) -> str:
+        if self.threads <= 1:
+            return f"host probe: a 1024² float32 matmul runs at {self.one:.0f} GFLOP/s on 1 thread"
+        return (f"host probe: a 1024² float32 matmul runs at {self.one:.0f} GFLOP/s on 1 thread and {self.many:.0f} "
+                f"on {self.threads} (×{self.many / self.one:.2f})")
+
+
+def thread_scaling(threads: int) -> ThreadProbe:
+    """The matmul probe on 1 and on `threads` threads: what a second thread is worth on the host at that moment."""
     one = matmul_gflops(1)
-    if threads <= 1:
-        return f"host probe: a 1024² float32 matmul runs at {one:.0f} GFLOP/s on 1 thread"
-    many = matmul_gflops(threads)
-    return (f"host probe: a 1024² float32 matmul runs at {one:.0f} GFLOP/s on 1 thread and {many:.0f} on {threads} "
-            f"(×{many / one:.2f})")
+    return ThreadProbe(one, matmul_gflops(threads) if threads > 1 else one, max(threads, 1))
 
 
 def cpu_counters(stat: str | Path = "/proc/stat") -> tuple[int, int] | None:
