@@ -54,5 +54,6 @@ def main(argv: list[str] | None = None) -> None:
         _fail(f"dvlo: error: {e.format_message()}", e.exit_code)
     except click_errors.Abort:  # Ctrl-D at a prompt
         _fail("Aborted!", 1)
-    if isinstance(code, int) and code:  # typer.Exit(code) or Ctrl-C (130), returned outside standalone mode
-        sys.exit(code)
+    # Exit as standalone typer does, 0 on success: callers (tests, torchrun workers) see a SystemExit either way.
+    # Outside standalone mode typer.Exit(code) and Ctrl-C (130) come back as the return value.
+    sys.exit(code if isinstance(code, int) else 0)
