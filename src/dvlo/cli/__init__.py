@@ -6,9 +6,15 @@ Command modules import heavy libraries (torch, matplotlib) inside the command, s
 from __future__ import annotations
 
 import sys
+from typing import NoReturn
 
 from dvlo.cli.app import app
 from dvlo.errors import DvloInputError
+
+try:  # typer 0.2x carries its own copy of click; older typers use the click package
+    from typer._click import exceptions as click_errors
+except ImportError:  # pragma: no cover - depends on the installed typer
+    from click import exceptions as click_errors
 
 # Subcommands: importing a module registers its commands on `app`.
 from dvlo.cli import inspect as _inspect  # noqa: E402,F401
@@ -23,13 +29,7 @@ from dvlo.cli import train as _train  # noqa: E402,F401
 from dvlo.cli import demo as _demo  # noqa: E402,F401
 
 
-try:  # typer 0.2x carries its own copy of click; older typers use the click package
-    from typer._click import exceptions as click_errors
-except ImportError:  # pragma: no cover - depends on the installed typer
-    from click import exceptions as click_errors
-
-
-def _fail(message: str, code: int = 2) -> None:
+def _fail(message: str, code: int = 2) -> NoReturn:
     print(message, file=sys.stderr)
     sys.exit(code)
 
