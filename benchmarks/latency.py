@@ -268,9 +268,11 @@ def main(argv: list[str] | None = None) -> None:
           "(a floor) | median ms/frame ÷ floor |")
     print("|---|---|---|---|")
     for name, g in gflop.items():
-        floor = 1000.0 * g / probe.many if probe else float("nan")
-        cells = ("-", "-") if not probe else (f"{floor:.1f}", f"{np.median(dvlo[name].wall) / floor:.1f}")
-        print(f"| {name} | {g:.2f} | {cells[0]} | {cells[1]} |")
+        cells = "- | -"  # CUDA: no probe
+        if probe:
+            floor = 1000.0 * g / probe.many
+            cells = f"{floor:.1f} | {np.median(dvlo[name].wall) / floor:.1f}"
+        print(f"| {name} | {g:.2f} | {cells} |")
     print()
     print("| module | cluster | attention | conv | lidar-only |")
     print("|---|---|---|---|---|")
