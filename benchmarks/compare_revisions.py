@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-RAW_DATE = REPO.parent / "shared" / "data" / "kitti-raw-mini" / "2011_09_26"
+RAW_DATE = REPO / "data" / "kitti" / "raw-mini" / "2011_09_26"
 DRIVE = "2011_09_26_drive_0013_sync"
 ORDER = [0, 1, 2, 3, 4, 3, 2, 1] * 2
 WARMUP = 3

@@ -50,7 +50,7 @@ import torch
 from dvlo.machine import cpu_counters, cpu_name, format_steal, keep_freed_memory, steal_share, thread_scaling
 
 REPO = Path(__file__).resolve().parents[1]
-RAW_DATE = REPO.parent / "shared" / "data" / "kitti-raw-mini" / "2011_09_26"
+RAW_DATE = REPO / "data" / "kitti" / "raw-mini" / "2011_09_26"
 DRIVE = "2011_09_26_drive_0013_sync"
 
 

@@ -7,7 +7,7 @@ For every sequence it streams all frames through `Odometry.step` (the network al
 alignment, `dvlo.direct_alignment`) and through KISS-ICP, evaluates each with the
 KITTI devkit metric (t_rel, r_rel; "-" where a path is shorter than 100 m), ATE (SE(3)-aligned) and the median
 ms per frame, and prints one markdown table with the machine and thread count. `--raw` adds the five real
-frames of ../shared/data/kitti-raw-mini after convert-raw (too short for t_rel: ATE and RPE only).
+frames of data/kitti/raw-mini after convert-raw (too short for t_rel: ATE and RPE only).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import torch
 from dvlo.machine import cpu_name
 
 REPO = Path(__file__).resolve().parents[1]
-RAW_DATE = REPO.parent / "shared" / "data" / "kitti-raw-mini" / "2011_09_26"
+RAW_DATE = REPO / "data" / "kitti" / "raw-mini" / "2011_09_26"
 
 
 def main() -> None:

@@ -3,7 +3,7 @@ scans come to real KITTI (points per scan, cylindrical-grid fill, share of point
 
     .venv/bin/python benchmarks/simulate.py [--frames 12] [--preset urban] [--with-flow]
 
-Prints one table; the real-KITTI row uses the five frames of drive 0013 in ../shared/data/kitti-raw-mini.
+Prints one table; the real-KITTI row uses the five frames of drive 0013 in data/kitti/raw-mini.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-RAW_DATE = REPO.parent / "shared" / "data" / "kitti-raw-mini" / "2011_09_26"
+RAW_DATE = REPO / "data" / "kitti" / "raw-mini" / "2011_09_26"
 
 
 def scan_stats(scan: np.ndarray, P2: np.ndarray, Tr: np.ndarray, hw: tuple[int, int]) -> tuple[int, float, float]:

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The simulated data of the shipped checkpoint (MODEL_CARD.md) and of the held-out evaluation, reproducibly.
 #   scripts/make_sim_data.sh [TRAIN_ROOT] [TEST_ROOT]     (defaults: data/sim and data/simtest)
-# Training: 00-06 replay the first 150 frames of the real KITTI trajectories 00-06 (../shared/data), 08-10 drive
+# Training: 00-06 replay the first 150 frames of the real KITTI trajectories 00-06 (data/kitti/odometry-poses), 08-10 drive
 # the bicycle model, 11-14 replay later stretches of 00, 02 and 05, 15-18 drive the bicycle model, 26-33 mix both;
 # validation: 07 (seed 1, the trainer's selector of runs 1-4), 19 and 25 (seeds 2001-2002, added after run 3 to
 # choose between runs; `--val 07,19,25`) and 39-42 (seeds 2003-2006, added for run 16); 43-48 training (run 17).
@@ -11,7 +11,7 @@
 set -euo pipefail
 TRAIN=${1:-data/sim}
 TEST=${2:-data/simtest}
-POSES=${POSES:-../shared/data/kitti-odometry-poses}
+POSES=${POSES:-data/kitti/odometry-poses}
 DVLO=${DVLO:-.venv/bin/dvlo}
 presets=(urban highway suburban suburban highway urban mixed)
 for s in 0 1 2 3 4 5 6; do

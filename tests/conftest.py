@@ -1,4 +1,4 @@
-"""Shared test fixtures: the real data in ../shared/data and a CLI runner that sees exit codes."""
+"""Shared test fixtures: the real KITTI data the repository carries (data/kitti) and a CLI runner that sees exit codes."""
 
 from __future__ import annotations
 
@@ -13,18 +13,18 @@ settings.register_profile("dvlo", deadline=None, max_examples=60)
 settings.load_profile("dvlo")
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = (REPO / ".." / "shared" / "data").resolve()
-RAW_MINI = SHARED_DATA / "kitti-raw-mini"
+REAL_DATA = REPO / "data" / "kitti"
+RAW_MINI = REAL_DATA / "raw-mini"
 RAW_DATE = RAW_MINI / "2011_09_26"
 RAW_DRIVE = "2011_09_26_drive_0013_sync"
-ODOM_POSES = SHARED_DATA / "kitti-odometry-poses"
+ODOM_POSES = REAL_DATA / "odometry-poses"
 
 
 @pytest.fixture(scope="session")
-def shared_data() -> Path:
-    if not SHARED_DATA.is_dir():
-        pytest.fail(f"real test data not found at {SHARED_DATA} (CI has ../shared/data beside the repo)")
-    return SHARED_DATA
+def real_data() -> Path:
+    if not REAL_DATA.is_dir():
+        pytest.fail(f"real test data not found at {REAL_DATA} (the repository carries it; is the clone complete?)")
+    return REAL_DATA
 
 
 @pytest.fixture(scope="module")

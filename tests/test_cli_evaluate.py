@@ -29,7 +29,7 @@ def perturbed(gt: np.ndarray, yaw: float = 1e-4, scale: float = 1.005) -> np.nda
 
 
 @pytest.fixture(scope="module")
-def real_pair(shared_data, tmp_path_factory) -> tuple[Path, Path, np.ndarray]:
+def real_pair(real_data, tmp_path_factory) -> tuple[Path, Path, np.ndarray]:
     d = tmp_path_factory.mktemp("real")
     gt = read_kitti_poses(ODOM_POSES / "00.txt")[:1500]
     est = perturbed(gt)

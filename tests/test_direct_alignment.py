@@ -107,7 +107,7 @@ def test_a_second_start_at_the_previous_motion_rescues_a_network_far_off(tunnel)
     assert np.array_equal(al.refine(T_true, cur, prev, prior=previous), al.refine(T_true, cur, prev))
 
 
-def test_real_kitti_frames_converge_to_one_pose_near_the_oxts_motion(shared_data):
+def test_real_kitti_frames_converge_to_one_pose_near_the_oxts_motion(real_data):
     """Real KITTI raw: the scans are not motion-compensated and OXTS is not exact, so the check is that the
     alignment started 0.3 m off lands where the one started at the OXTS motion lands, within 0.12 m of OXTS."""
     from dvlo.data.kitti_raw import KittiRawDrive

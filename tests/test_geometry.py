@@ -195,7 +195,7 @@ def test_nearest_point_wins_deterministically():
     assert gather_to_grid(xyz, none).abs().sum() == 0
 
 
-def test_range_image_of_real_scan_fills_like_kitti(shared_data):
+def test_range_image_of_real_scan_fills_like_kitti(real_data):
     from conftest import RAW_DATE, RAW_DRIVE
     from dvlo.data.kitti import read_scan
 

@@ -30,7 +30,7 @@ CALIB = Calib(P0=P2 * [1, 1, 1, 0], P1=P2 * [1, 1, 1, 0] + [[0, 0, 0, -386.1448]
 
 
 @pytest.fixture(scope="session")
-def sequence_template(tmp_path_factory, shared_data):
+def sequence_template(tmp_path_factory, real_data):
     """A 5-frame odometry sequence made of the real raw scans and images (poses: 1 m steps forward)."""
     root = tmp_path_factory.mktemp("template") / "kitti"
     writer = KittiOdometryWriter(root, "00")

@@ -38,7 +38,7 @@ def _convert(out: Path, *extra: str) -> None:
 
 
 @pytest.fixture(scope="module")
-def converted(tmp_path_factory, shared_data) -> Path:
+def converted(tmp_path_factory, real_data) -> Path:
     """The 5 real frames converted once for the read-only checks."""
     out = tmp_path_factory.mktemp("odom")
     _convert(out)
@@ -51,8 +51,8 @@ def seq(converted) -> KittiOdometrySequence:
 
 
 @pytest.fixture
-def raw_copy(tmp_path, shared_data) -> Path:
-    """A writable copy of the real date folder (the shared data is read-only) to damage in one test."""
+def raw_copy(tmp_path, real_data) -> Path:
+    """A writable copy of the real date folder (the committed data stays untouched) to damage in one test."""
     dst = tmp_path / "raw" / RAW_DATE.name
     shutil.copytree(RAW_DATE, dst, copy_function=shutil.copyfile)
     for root, dirs, _ in os.walk(dst):
@@ -73,7 +73,7 @@ def _hand_rigid(path: Path) -> np.ndarray:
 # --------------------------------------------------------------------------------------------- conversion
 
 
-def test_convert_writes_an_odometry_sequence(run_cli, tmp_path, shared_data):
+def test_convert_writes_an_odometry_sequence(run_cli, tmp_path, real_data):
     out = tmp_path / "odom"
     res = run_cli("convert-raw", RAW_DATE, RAW_DRIVE, out, "--sequence", SEQ)
     assert res.code == 0, res.err
@@ -128,7 +128,7 @@ def test_poses_start_at_identity_and_move_forward_at_the_oxts_speed(seq):
     np.testing.assert_allclose(drive.frame(4).pose, P[4], atol=1e-9)
 
 
-def test_frame_range_rebases_poses_and_times(tmp_path, converted, shared_data):
+def test_frame_range_rebases_poses_and_times(tmp_path, converted, real_data):
     out = tmp_path / "part"
     _convert(out, "--frames", "1:4")
     part = KittiOdometrySequence(out, SEQ)
@@ -335,7 +335,7 @@ def test_image_size_disagrees_with_calibration(run_cli, raw_copy, tmp_path):
     _assert_nothing_written(tmp_path, out)
 
 
-def test_missing_drive_folder(run_cli, tmp_path, shared_data):
+def test_missing_drive_folder(run_cli, tmp_path, real_data):
     out = tmp_path / "odom"
     res = run_cli("convert-raw", RAW_DATE, "2011_09_26_drive_0099_sync", out, "--sequence", SEQ)
     assert_clean_error(res, "2011_09_26_drive_0099_sync", "drive folder not found")
@@ -353,7 +353,7 @@ def test_malformed_timestamp(run_cli, raw_copy, tmp_path):
     _assert_nothing_written(tmp_path, out)
 
 
-def test_frame_range_outside_the_drive(run_cli, tmp_path, shared_data):
+def test_frame_range_outside_the_drive(run_cli, tmp_path, real_data):
     out = tmp_path / "odom"
     res = run_cli("convert-raw", RAW_DATE, RAW_DRIVE, out, "--sequence", SEQ, "--frames", "3:9")
     assert_clean_error(res, RAW_DRIVE, "3:9", "5 frames")

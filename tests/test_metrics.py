@@ -33,7 +33,7 @@ def chain(first: np.ndarray, rel: np.ndarray) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def gt00(shared_data) -> np.ndarray:
+def gt00(real_data) -> np.ndarray:
     return read_kitti_poses(ODOM_POSES / "00.txt")[:1500]
 
 

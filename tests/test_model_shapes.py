@@ -15,7 +15,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
-def drive(shared_data):
+def drive(real_data):
     from dvlo.data.kitti_raw import KittiRawDrive
 
     return KittiRawDrive(RAW_DATE, RAW_DRIVE)

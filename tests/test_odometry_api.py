@@ -20,7 +20,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
-def frames(shared_data):
+def frames(real_data):
     from dvlo.data.kitti_raw import KittiRawDrive
 
     drive = KittiRawDrive(RAW_DATE, RAW_DRIVE)

@@ -52,7 +52,7 @@ def test_warp_points_matches_matrix_and_keeps_empty_pixels_empty():
 
 
 @pytest.fixture(scope="module")
-def real_scan(shared_data):
+def real_scan(real_data):
     from dvlo.data.kitti_raw import KittiRawDrive
 
     drive = KittiRawDrive(RAW_DATE, RAW_DRIVE)

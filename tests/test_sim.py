@@ -339,7 +339,7 @@ def test_tunnel_degenerate_for_lidar_but_textured_for_camera():
     assert tunnel[2] > 0.6 * urban[2], (tunnel[2], urban[2])  # the camera still sees texture
 
 
-def test_replay_kitti_trajectory(tmp_path, run_cli, shared_data):
+def test_replay_kitti_trajectory(tmp_path, run_cli, real_data):
     from dvlo.trajectory import read_kitti_poses
 
     src = ODOM_POSES / "00.txt"
@@ -375,7 +375,7 @@ def test_straight_trajectory_replays_as_a_tunnel_with_varying_speed(tmp_path):
     assert (kinds == TUNNEL).all()
 
 
-def test_bad_trajectory_line_is_a_clean_error(tmp_path, run_cli, shared_data):
+def test_bad_trajectory_line_is_a_clean_error(tmp_path, run_cli, real_data):
     lines = (ODOM_POSES / "00.txt").read_text().splitlines()[:5]
     lines[2] = "1 2 3 not-a-number"
     bad = tmp_path / "bad_poses.txt"

@@ -14,7 +14,7 @@ from conftest import RAW_DATE, RAW_DRIVE, REPO, assert_clean_error
 
 
 @pytest.fixture(scope="module")
-def raw_root(tmp_path_factory, shared_data):
+def raw_root(tmp_path_factory, real_data):
     """Real KITTI frames in the odometry layout: 00 = frames 0-4, 01 = frames 1-4 (validation)."""
     from dvlo.cli import main
 
