@@ -29,6 +29,7 @@ def main() -> None:
     from dvlo.data.kitti import KittiOdometrySequence
     from dvlo.metrics.report import evaluate_trajectories
     from dvlo.pipeline import COMPARED, make_odometry, run_sequence, write_run
+    from dvlo.viz.trajectory_plots import plot_pairs
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path)
@@ -59,8 +60,9 @@ def main() -> None:
             odo = make_odometry(method, seq.calib, checkpoint, args.device, align=align)
             run = run_sequence(seq, odo, name, args.device)
             write_run(run, args.out / name)
-            m = evaluate_trajectories({seq.name: (seq.poses, run.poses_cam0)}, args.out / name / seq.name,
-                                      label=name)["sequences"][seq.name]
+            pair, out = {seq.name: (seq.poses, run.poses_cam0)}, args.out / name / seq.name
+            m = evaluate_trajectories(pair, out)["sequences"][seq.name]
+            plot_pairs(out, pair, label=name)
             rows.append((seq.name, name, len(seq), m, run.timing()))
 
     def cell(v, fmt):

@@ -49,7 +49,7 @@ def run_demo(out: Path, checkpoint: Path | None, device: str = "cpu", spec: Demo
     from dvlo.checkpoint import shipped_checkpoint
     from dvlo.metrics.report import evaluate_trajectories
     from dvlo.pipeline import COMPARED, LABELS, make_odometry, run_sequence, write_run
-    from dvlo.viz.trajectory_plots import plot_trajectories
+    from dvlo.viz.trajectory_plots import plot_pairs, plot_trajectories
 
     checkpoint = checkpoint or shipped_checkpoint()
     seq = demo_sequence(out / "data", spec, workers)  # load (simulated once, then cached)
@@ -59,8 +59,10 @@ def run_demo(out: Path, checkpoint: Path | None, device: str = "cpu", spec: Demo
         run = run_sequence(seq, odo, name, device)
         write_run(run, out / name)
         estimates[name], timings[name] = run.poses_cam0, run.timing()
-    metrics = {m: evaluate_trajectories({seq.name: (seq.poses, est)}, out / m, label=m)  # evaluate
-               for m, est in estimates.items()}
+    metrics = {}
+    for m, est in estimates.items():  # evaluate
+        metrics[m] = evaluate_trajectories({seq.name: (seq.poses, est)}, out / m)
+        plot_pairs(out / m, {seq.name: (seq.poses, est)}, label=m)
     figure = out / "demo.png"  # write results
     plot_trajectories(figure, seq.poses, {LABELS[m]: est for m, est in estimates.items()},
                       title=f"Simulated sequence {seq.name} ({spec.preset}, seed {spec.seed}, {len(seq)} frames)")

@@ -47,6 +47,7 @@ def evaluate_cmd(
     """
     from dvlo.fileio import atomic_dir
     from dvlo.metrics.report import evaluate_trajectories, format_table, load_pairs
+    from dvlo.viz.trajectory_plots import plot_pairs
     from dvlo.trajectory import write_tum_poses
 
     if out.exists() and not out.is_dir():
@@ -54,7 +55,8 @@ def evaluate_cmd(
     pairs, sources = load_pairs(gt, est)
     # Build the folder's files under a temporary name and move them in at the end: nothing half-written.
     with atomic_dir(out) as tmp:
-        metrics = evaluate_trajectories(pairs, tmp, plot=True, sources=sources)
+        metrics = evaluate_trajectories(pairs, tmp, sources=sources)
+        plot_pairs(tmp, pairs)
         if tum:
             for name, (_, e) in pairs.items():
                 write_tum_poses(tmp / f"{name}.tum.txt", e)

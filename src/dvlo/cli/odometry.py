@@ -51,6 +51,7 @@ def odometry_cmd(
     from dvlo.errors import DvloInputError
     from dvlo.machine import format_steal
     from dvlo.metrics.report import evaluate_trajectories, format_table
+    from dvlo.viz.trajectory_plots import plot_pairs
     from dvlo.pipeline import make_odometry, run_sequence, write_run
 
     if method not in ("dvlo", "kiss-icp"):
@@ -77,6 +78,8 @@ def odometry_cmd(
                f"on {device}, {timing['threads']} threads, host steal {format_steal(timing['host_steal'])}")
     if seq.poses is not None:  # evaluate, write results
         gt = seq.poses[: len(run.poses_cam0)]
-        metrics = evaluate_trajectories({sequence: (gt, run.poses_cam0)}, out, label=method)
+        pair = {sequence: (gt, run.poses_cam0)}
+        metrics = evaluate_trajectories(pair, out)
+        plot_pairs(out, pair, label=method)
         typer.echo(format_table(metrics))
         typer.echo(f"metrics: {out / 'metrics.json'}, plot: {out / (sequence + '.png')}")

@@ -18,6 +18,13 @@ SEGMENT_LENGTHS = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
 COL_FIRST, COL_LENGTH, COL_T_ERR, COL_R_ERR = 0, 1, 2, 3
 
 
+def no_segments_note(path_length: float) -> str:
+    """What a table or plot says instead of t_rel / r_rel for a path without any devkit segment."""
+    if path_length < SEGMENT_LENGTHS[0]:
+        return f"no segments (path {path_length:.1f} m < {SEGMENT_LENGTHS[0]:g} m)"
+    return f"no segments (path {path_length:.1f} m)"
+
+
 def check_pair(
     gt: np.ndarray, est: np.ndarray, est_path=None, gt_path=None
 ) -> tuple[np.ndarray, np.ndarray]:

@@ -145,12 +145,6 @@ def metrics_json(metrics: dict) -> str:
     return json.dumps(metrics, indent=2, allow_nan=False) + "\n"
 
 
-def no_segments_note(path_length: float) -> str:
-    if path_length < kitti.SEGMENT_LENGTHS[0]:
-        return f"no segments (path {path_length:.1f} m < {kitti.SEGMENT_LENGTHS[0]:g} m)"
-    return f"no segments (path {path_length:.1f} m)"
-
-
 def _cell(v: float | None, digits: int) -> str:
     return "-" if v is None else f"{v:.{digits}f}"
 
@@ -173,7 +167,7 @@ def format_table(metrics: dict) -> str:
     for name, d in metrics["sequences"].items():
         rows.append(row(name, d))
         # spec: a sequence under 100 m has no segments: say so in its row rather than print NaN.
-        row_notes.append(f"  {no_segments_note(d['path_length'])}" if d["segments"] == 0 else "")
+        row_notes.append(f"  {kitti.no_segments_note(d['path_length'])}" if d["segments"] == 0 else "")
     mean, pooled = metrics["mean"], metrics["pooled"]
     if len(metrics["sequences"]) > 1:
         rows.append(row(f"mean ({mean['sequences_used']}/{mean['sequences_total']})", mean))
@@ -197,15 +191,13 @@ def format_table(metrics: dict) -> str:
 def evaluate_trajectories(
     pairs: dict[str, tuple[np.ndarray, np.ndarray]],
     out_dir: str | Path | None = None,
-    plot: bool = True,
-    label: str = "Estimate",
     sources: dict[str, Path] | None = None,
 ) -> dict:
     """Evaluate {NAME: (gt [n,4,4], est [n,4,4])}; return the metrics.json dict.
 
-    With `out_dir`, also writes out_dir/metrics.json and (plot=True) out_dir/NAME.png, each atomically, after
-    every pair was evaluated (bad input raises DvloInputError before anything is written). `sources` maps a name
-    to its estimate file, for error messages; `label` names the estimate in the plots' legends.
+    With `out_dir`, also writes out_dir/metrics.json atomically, after every pair was evaluated (bad input raises
+    DvloInputError before anything is written). `sources` maps a name to its estimate file, for error messages.
+    The plots of the same pairs are `dvlo.viz.trajectory_plots.plot_pairs` (metrics never import plotting).
     """
     if not pairs:
         raise DvloInputError(None, "nothing to evaluate: no (ground truth, estimate) pairs given")
@@ -213,13 +205,7 @@ def evaluate_trajectories(
     seqs = {name: evaluate_sequence(gt, est, sources.get(name)) for name, (gt, est) in pairs.items()}
     metrics = metrics_dict(seqs)
     if out_dir is not None:
-        out_dir = Path(out_dir)
-        if plot:
-            from dvlo.viz.trajectory_plots import plot_trajectories
-
-            for name, (gt, est) in pairs.items():
-                plot_trajectories(out_dir / f"{name}.png", gt, {label: est}, title=f"Sequence {name}")
-        write_text_atomic(out_dir / "metrics.json", metrics_json(metrics))
+        write_text_atomic(Path(out_dir) / "metrics.json", metrics_json(metrics))
     return metrics
 
 

@@ -208,7 +208,7 @@ class Trainer(EpochLoop):
             run = run_sequence(seq, odo, "dvlo", str(self.device), progress=False)
             pairs[seq.name] = (seq.poses, run.poses_cam0)
         self.model.train()
-        m = evaluate_trajectories(pairs, plot=False)["mean"]
+        m = evaluate_trajectories(pairs)["mean"]
         return {"val_t_rel": m.get("t_rel"), "val_r_rel": m.get("r_rel"), "val_ate": m.get("ate_rmse")}
 
     # ---- the loop (dvlo.train.loop) ----------------------------------------------------------------------

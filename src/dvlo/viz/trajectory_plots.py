@@ -85,12 +85,17 @@ def plot_trajectories(
             ax.legend(loc="best", fontsize="small")
         else:
             # spec: a path shorter than 100 m has no segments: say so rather than draw nothing.
-            from dvlo.metrics.report import no_segments_note
-
-            ax.text(0.5, 0.5, no_segments_note(path_len), ha="center", va="center", transform=ax.transAxes)
+            ax.text(0.5, 0.5, kitti.no_segments_note(path_len), ha="center", va="center", transform=ax.transAxes)
     ax_r.set_xlabel("Path Length [m]")
     ax_t.set_title("Error by segment length")
     if title:
         fig.suptitle(title)
     with atomic_path(out_png) as tmp:
         fig.savefig(tmp, format="png", dpi=dpi)
+
+
+def plot_pairs(out_dir: str | Path, pairs: dict[str, tuple[np.ndarray, np.ndarray]], label: str = "Estimate") -> None:
+    """out_dir/NAME.png for each {NAME: (gt, est)} of `dvlo.metrics.report.evaluate_trajectories`; `label` names the
+    estimate in the legend."""
+    for name, (gt, est) in pairs.items():
+        plot_trajectories(Path(out_dir) / f"{name}.png", gt, {label: est}, title=f"Sequence {name}")
