@@ -44,6 +44,9 @@ class DVLOConfig(BaseModel):
 
     # ---- §3 image branch -----------------------------------------------------------------------------------
     image_channels: tuple[int, int, int, int] = (16, 32, 64, 128)  # conv pyramid channels, = point channels
+    # Each block's second conv3×3: "bn_relu" (ours) follows it with BN + ReLU, so every image feature is ≥ 0;
+    # "conv" (the spec's and the public code's BasicBlock) stops after the conv (with a bias), features signed.
+    image_block_second: Literal["bn_relu", "conv"] = "bn_relu"
 
     # ---- §4-5 fusion and ablations -------------------------------------------------------------------------
     modality: Literal["fused", "lidar-only"] = "fused"  # lidar-only: no image branch at all, F_G = F_P
@@ -51,12 +54,18 @@ class DVLOConfig(BaseModel):
     global_fusion: Literal["adaptive", "gated", "none"] = "adaptive"  # §5: paper's adaptive / public code's gated
     placement: Literal["zeros", "point"] = "zeros"  # §4.6: non-fusable pixels of F_L hold zeros / keep F_P
     local_regions: tuple[Pair, Pair, Pair, Pair] = ((8, 8), (4, 4), (2, 2), (1, 1))  # §4.3 region folds per level
+    # "gated" only: the public code also runs a 1×1 conv (C -> C, no activation) on F_L before its alignment; we
+    # drop it by default (it composes linearly with the alignment conv, so it adds parameters, not expressiveness).
+    gated_image_conv: bool = False
 
     # ---- §6 cost volume, coarse pose, refinement -----------------------------------------------------------
     cv_mlp: tuple[int, ...] = (128, 64, 64)  # h = MLP([geo, f1_p, f2_q])
     cv_attn_mlp: tuple[int, ...] = (128, 64)  # attention weights, both stages
     cv_first_window: Pair = (5, 35)  # first (unwarped) l2 cost volume: window in f2
     cv_first_k: int = 32  # ... and its K_q
+    # Stage-1 kNN of every cost volume: f2 points farther than this (m) from the f1 point are not neighbours. None:
+    # no cap (ours); the public code caps at 100 m, which no pair within max_radius_xy = 30 m can reach.
+    cv_knn_max_dist: float | None = None
     cv_refine_windows: tuple[Pair, Pair, Pair] = ((11, 41), (7, 25), (5, 15))  # refinement windows at l0, l1, l2
     cv_refine_k: int = 6  # K_q of the refinement cost volumes
     cv_stage2_window: Pair = (3, 5)  # stage-2 (within f1) window
@@ -74,12 +83,19 @@ class DVLOConfig(BaseModel):
     upconv_mlp2: tuple[int, ...] = (64,)  # after concatenating the dense f1 features
     head_hidden: int = 256  # FC 64→256 of the pose head
     head_dropout: float = 0.5  # dropout, drawn separately for the q and t branches
+    # Initial pose head: "identity" (ours; the spec is silent) starts every head at q = (1, 0, 0, 0), t = 0 with
+    # small output weights, so an untrained network's first warps are small; "default" is PyTorch's Linear init,
+    # as the public code has.
+    head_init: Literal["identity", "default"] = "identity"
 
     # ---- §7 loss -------------------------------------------------------------------------------------------
     loss_level_weights: tuple[float, float, float, float] = (0.2, 0.4, 0.8, 1.6)  # l0..l3 (paper: 1.6 at l3)
     k_x_init: float = 0.0  # learnable translation loss scale
     k_q_init: float = -2.5  # learnable rotation loss scale
     decay_loss_weights: bool = False  # public code applies Adam weight decay to k_x, k_q; we keep them out (§7)
+    # L_q compares q_gt with "nearest": the predicted q or −q, whichever is nearer (ours: one rotation, one loss);
+    # "as_predicted": q itself, as the paper's eq. 14 and the spec write it.
+    loss_quat_sign: Literal["nearest", "as_predicted"] = "nearest"
 
     # ---- misc ----------------------------------------------------------------------------------------------
     neighbor_seed: int = 0  # seed of the fixed slot order used by random-K selection in eval (deterministic)

@@ -77,11 +77,12 @@ class AttentiveCostVolume(nn.Module):
         stage2_k: int = 4,
         stage2_radius: float = 4.5,
         seed: int = 0,
+        knn_max_dist: float | None = None,  # stage 1: no f2 neighbour farther than this (m); None = no cap
     ):
         super().__init__()
         if attn_mlp[-1] != mlp[-1]:
             raise ValueError(f"attention width {attn_mlp[-1]} must equal the cost width {mlp[-1]} (per-channel w)")
-        self.window, self.k, self.seed = window, k, seed
+        self.window, self.k, self.seed, self.knn_max_dist = window, k, seed, knn_max_dist
         self.stage2_window, self.stage2_k, self.stage2_radius = stage2_window, stage2_k, stage2_radius
         self.out_ch = mlp[-1]
         geo_ch = attn_mlp[-1]
@@ -105,7 +106,7 @@ class AttentiveCostVolume(nn.Module):
 
         # Stage 1: K_q nearest f2 points in the window, attention over them.
         table = window_table((H, W), (H, W), self.window, device=p1.device)  # [S, L]
-        win = window_candidates(f2.xyz.reshape(B, 3, L), f2.valid.reshape(B, L), p1, table)
+        win = window_candidates(f2.xyz.reshape(B, 3, L), f2.valid.reshape(B, L), p1, table, self.knn_max_dist)
         idx, ok = select_knn(win, self.k)  # [B, K, L]
         K = idx.shape[1]
         ok = centres.take(ok & v1[:, None])[0]  # [K, M]

@@ -58,7 +58,7 @@ class RefineLevel(nn.Module):
         self.grid: CylindricalGrid = cfg.level_grids[level]
         self.cost_volume = AttentiveCostVolume(
             point_ch, point_ch, cfg.cv_refine_windows[level], cfg.cv_refine_k, cfg.cv_mlp, cfg.cv_attn_mlp,
-            cfg.cv_stage2_window, cfg.cv_stage2_k, cfg.cv_stage2_radius[level], seed,
+            cfg.cv_stage2_window, cfg.cv_stage2_k, cfg.cv_stage2_radius[level], seed, cfg.cv_knn_max_dist,
         )
         up = dict(window=cfg.upconv_window, k=cfg.upconv_k, radius=cfg.upconv_radius[level], mlp=cfg.upconv_mlp,
                   mlp2=cfg.upconv_mlp2)
@@ -67,7 +67,7 @@ class RefineLevel(nn.Module):
         self.up_mask = SetUpConv(emb, point_ch, stride, seed=seed + 2, **up)
         self.embedding_mlp = shared_mlp(point_ch + 2 * emb, cfg.mask_mlp)  # E^l = MLP([f1_warp, CV^l, up(E)])
         self.mask_mlp = shared_mlp(point_ch + 2 * emb, cfg.mask_mlp)  # M^l = MLP([f1_warp, CV^l, up(M)])
-        self.head = PoseHead(emb, cfg.head_hidden, cfg.head_dropout)
+        self.head = PoseHead(emb, cfg.head_hidden, cfg.head_dropout, cfg.head_init)
 
     def forward(
         self, f1: PointLevel, f2: PointLevel, coarse: PointLevel, coarse_mask: Tensor, q: Tensor, t: Tensor
@@ -97,26 +97,26 @@ class DVLO(nn.Module):
         )
         D = self.point_branch.channels  # point channels per level
         if self.fused:  # lidar-only has no image branch at all (not even unused weights)
-            self.image_branch = ImagePyramid(cfg.image_channels)
+            self.image_branch = ImagePyramid(cfg.image_channels, second_form=cfg.image_block_second)
             self.local_fusers = nn.ModuleList(
                 build_local_fuser(cfg.local_fusion, c, r) for c, r in zip(cfg.image_channels, cfg.local_regions)
             )
             self.global_fusers = nn.ModuleList(
-                build_global_fuser(cfg.global_fusion, d, c) for d, c in zip(D, cfg.image_channels)
+                build_global_fuser(cfg.global_fusion, d, c, cfg.gated_image_conv) for d, c in zip(D, cfg.image_channels)
             )
         E = cfg.cv_mlp[-1]  # embedding width (64)
         self.cost_volume = AttentiveCostVolume(
             D[2], D[2], cfg.cv_first_window, cfg.cv_first_k, cfg.cv_mlp, cfg.cv_attn_mlp,
-            cfg.cv_stage2_window, cfg.cv_stage2_k, cfg.cv_stage2_radius[2], cfg.neighbor_seed + 50,
+            cfg.cv_stage2_window, cfg.cv_stage2_k, cfg.cv_stage2_radius[2], cfg.neighbor_seed + 50, cfg.cv_knn_max_dist,
         )
         self.coarse_embedding = SetConv(
             E, cfg.coarse_mlp, cfg.coarse_window, cfg.point_strides[3], cfg.coarse_k, cfg.coarse_radius,
             cfg.neighbor_seed + 60,
         )
         self.coarse_mask = shared_mlp(D[3] + E, cfg.mask_mlp)  # M = MLP([F1_l3, E_l3]) (paper eq. 9)
-        self.coarse_head = PoseHead(E, cfg.head_hidden, cfg.head_dropout)
+        self.coarse_head = PoseHead(E, cfg.head_hidden, cfg.head_dropout, cfg.head_init)
         self.refinement = nn.ModuleList(RefineLevel(cfg, level, D[level], E) for level in (2, 1, 0))
-        self.loss = DVLOLoss(cfg.loss_level_weights, cfg.k_x_init, cfg.k_q_init)
+        self.loss = DVLOLoss(cfg.loss_level_weights, cfg.k_x_init, cfg.k_q_init, cfg.loss_quat_sign)
 
     # ------------------------------------------------------------------------------------------------ stages
     def encode(self, frame: FrameBatch) -> list[PointLevel]:

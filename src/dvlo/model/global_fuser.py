@@ -11,7 +11,8 @@ pyramid through every variant.
   C != D. The weights are per element (D channels), as eq. 7's ⊙ says.
 - "gated" (the public code's, CamLiFlow-style; spec §5 list): both inputs aligned by 1×1 conv + LeakyReLU(0.1),
   two heads give 2 channels each through a sigmoid, their sum is softmaxed over the 2 channels -> one weight per
-  pixel per modality, weighted sum. (The public code also runs an extra 1×1 conv on F_L before the gate; not kept.)
+  pixel per modality, weighted sum. The public code also runs an extra 1×1 conv on F_L before the alignment:
+  `image_conv=True` (DVLOConfig.gated_image_conv) keeps it, off by default.
 - "none" ("w/o GoF", table 5): the local fused features are used directly: F_G = F_L' at fusable pixels and F_P
   elsewhere (F_L' = F_L mapped to D when C != D, else F_L itself).
 
@@ -58,15 +59,17 @@ class AdaptiveGlobalFuser(nn.Module):
 class GatedGlobalFuser(nn.Module):
     """The public code's gated fusion (CamLiFlow style), offered as a config value (spec §5)."""
 
-    def __init__(self, point_channels: int, image_channels: int) -> None:
+    def __init__(self, point_channels: int, image_channels: int, image_conv: bool = False) -> None:
         super().__init__()
+        # The public code's extra 1×1 conv on F_L (linear, before the alignment's conv + LeakyReLU).
+        self.image_conv = nn.Conv2d(image_channels, image_channels, kernel_size=1) if image_conv else nn.Identity()
         self.align_l = _align(image_channels, point_channels)
         self.align_p = _align(point_channels, point_channels)
         self.head_l = nn.Sequential(nn.Conv2d(point_channels, 2, kernel_size=1), nn.Sigmoid())
         self.head_p = nn.Sequential(nn.Conv2d(point_channels, 2, kernel_size=1), nn.Sigmoid())
 
     def forward(self, f_p: Tensor, f_l: Tensor, fusable: Tensor) -> Tensor:
-        f_l = self.align_l(f_l)  # [B, D, H, W]
+        f_l = self.align_l(self.image_conv(f_l))  # [B, D, H, W]
         f_p = self.align_p(f_p)  # [B, D, H, W]
         w = torch.softmax(self.head_l(f_l) + self.head_p(f_p), dim=1)  # [B, 2, H, W]: (image, point) weights
         return f_l * w[:, 0:1] + f_p * w[:, 1:2]  # [B, D, H, W]
@@ -90,10 +93,16 @@ _GLOBAL_FUSERS: dict[str, type[nn.Module]] = {
 }
 
 
-def build_global_fuser(kind: GlobalFuserKind, point_channels: int, image_channels: int) -> nn.Module:
-    """The Global Fuser of one level: F_P with `point_channels` (D), F_L with `image_channels` (C), output D."""
+def build_global_fuser(kind: GlobalFuserKind, point_channels: int, image_channels: int,
+                       gated_image_conv: bool = False) -> nn.Module:
+    """The Global Fuser of one level: F_P with `point_channels` (D), F_L with `image_channels` (C), output D.
+    `gated_image_conv`: the public code's extra 1×1 conv on F_L, for the "gated" fuser only."""
     if kind not in _GLOBAL_FUSERS:
         raise ValueError(f"unknown global fuser {kind!r}; expected one of {sorted(_GLOBAL_FUSERS)}")
+    if kind == "gated":
+        return GatedGlobalFuser(point_channels, image_channels, gated_image_conv)
+    if gated_image_conv:
+        raise ValueError("gated_image_conv applies to the 'gated' global fuser only")
     return _GLOBAL_FUSERS[kind](point_channels, image_channels)
 
 

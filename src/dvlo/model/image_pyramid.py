@@ -1,8 +1,11 @@
 """Image branch: a small four-level convolutional pyramid (spec §3).
 
-Each level is one block of the public code's form:
+Each level is one block:
 
     conv3x3(stride s) + BN + ReLU, then conv3x3(stride 3 if s == 2 else 2s) + BN + ReLU
+
+The public code's block (and the spec's) stops after the second conv, so its features are signed; ours ends in
+BN + ReLU, so every image feature is ≥ 0. `DVLOConfig.image_block_second = "conv"` gives the public code's form.
 
 With s = (2, 1, 1, 1) the per-level strides are 2·3 = 6, then 1·2 = 2 three times, so a 384×1296 input gives
 
@@ -49,14 +52,20 @@ class ConvBNReLU(nn.Sequential):
 
 
 class ImageBlock(nn.Module):
-    """One pyramid level: conv3x3(s)+BN+ReLU, then conv3x3(3 if s == 2 else 2s)+BN+ReLU (spec §3)."""
+    """One pyramid level: conv3x3(s)+BN+ReLU, then conv3x3(3 if s == 2 else 2s), followed by BN+ReLU
+    (`second="bn_relu"`, ours) or by nothing (`second="conv"`, the spec's and the public code's block)."""
 
-    def __init__(self, c_in: int, c_out: int, stride: int) -> None:
+    def __init__(self, c_in: int, c_out: int, stride: int, second_form: str = "bn_relu") -> None:
         super().__init__()
         second = 3 if stride == 2 else 2 * stride
         self.stride = stride * second  # total downsampling of this block
         self.conv1 = ConvBNReLU(c_in, c_out, stride)
-        self.conv2 = ConvBNReLU(c_out, c_out, second)
+        if second_form == "bn_relu":
+            self.conv2: nn.Module = ConvBNReLU(c_out, c_out, second)
+        elif second_form == "conv":
+            self.conv2 = nn.Conv2d(c_out, c_out, kernel_size=3, stride=second, padding=1)
+        else:
+            raise ValueError(f"unknown image block form {second_form!r}; expected 'bn_relu' or 'conv'")
 
     def forward(self, x: Tensor) -> Tensor:
         return self.conv2(self.conv1(x))  # [B, C_out, H / stride, W / stride] (rounded up)
@@ -70,12 +79,14 @@ class ImagePyramid(nn.Module):
         channels: tuple[int, ...] = (16, 32, 64, 128),  # output channels per level (spec §3)
         strides: tuple[int, ...] = DEFAULT_STRIDES,  # first-conv stride of each block (see module docstring)
         in_channels: int = 3,  # RGB, ImageNet-normalised (spec §1)
+        second_form: str = "bn_relu",  # what follows each block's second conv (DVLOConfig.image_block_second)
     ) -> None:
         super().__init__()
         if len(channels) != len(strides):
             raise ValueError(f"channels {channels} and strides {strides} must have the same length")
         c_ins = (in_channels, *channels[:-1])
-        self.blocks = nn.ModuleList(ImageBlock(ci, co, s) for ci, co, s in zip(c_ins, channels, strides))
+        self.blocks = nn.ModuleList(
+            ImageBlock(ci, co, s, second_form) for ci, co, s in zip(c_ins, channels, strides))
         self.channels = tuple(channels)
 
     @property

@@ -18,8 +18,12 @@ from dvlo.geometry.se3 import qt_from_se3
 class DVLOLoss(nn.Module):
     """`(quats, trans)` per level (l0..l3) and ground truth T_gt `[B, 4, 4]` (f1 -> f2, LiDAR frame) -> loss."""
 
-    def __init__(self, level_weights: tuple[float, ...] = (0.2, 0.4, 0.8, 1.6), k_x: float = 0.0, k_q: float = -2.5):
+    def __init__(self, level_weights: tuple[float, ...] = (0.2, 0.4, 0.8, 1.6), k_x: float = 0.0, k_q: float = -2.5,
+                 quat_sign: str = "nearest"):
         super().__init__()
+        if quat_sign not in ("nearest", "as_predicted"):
+            raise ValueError(f"unknown quaternion sign rule {quat_sign!r}; expected 'nearest' or 'as_predicted'")
+        self.nearest_sign = quat_sign == "nearest"
         self.level_weights = tuple(level_weights)  # l0..l3
         self.k_x = nn.Parameter(torch.tensor(float(k_x)))
         self.k_q = nn.Parameter(torch.tensor(float(k_q)))
@@ -34,8 +38,8 @@ class DVLOLoss(nn.Module):
         total = quats[0].new_zeros(())
         parts: dict[str, float] = {}
         for level, (w, q, t) in enumerate(zip(self.level_weights, quats, trans)):
-            # q and −q are one rotation; compare with the sign nearer q_gt (the head starts at w > 0 anyway).
-            q = torch.where((q * q_gt).sum(-1, keepdim=True) < 0, -q, q)
+            if self.nearest_sign:  # q and −q are one rotation; compare with the sign nearer q_gt (not the paper's)
+                q = torch.where((q * q_gt).sum(-1, keepdim=True) < 0, -q, q)
             loss, l_t, l_q = self.level_loss(q, t, q_gt, t_gt)
             total = total + w * loss
             parts[f"l{level}_t"] = float(l_t.detach())

@@ -29,13 +29,17 @@ def weighted_embedding(embedding: Tensor, mask_logits: Tensor, valid: Tensor) ->
 class PoseHead(nn.Module):
     """`[B, C]` pooled embedding -> (q `[B, 4]` unit, t `[B, 3]`)."""
 
-    def __init__(self, in_ch: int = 64, hidden: int = 256, dropout: float = 0.5):
+    def __init__(self, in_ch: int = 64, hidden: int = 256, dropout: float = 0.5, init: str = "identity"):
         super().__init__()
         self.fc = nn.Linear(in_ch, hidden)
         self.drop_q = nn.Dropout(dropout)  # two modules: independent masks for the two branches (§6.4)
         self.drop_t = nn.Dropout(dropout)
         self.fc_q = nn.Linear(hidden, 4)
         self.fc_t = nn.Linear(hidden, 3)
+        if init not in ("identity", "default"):
+            raise ValueError(f"unknown pose head init {init!r}; expected 'identity' or 'default'")
+        if init == "default":  # PyTorch's Linear init, as the public code
+            return
         # Our choice (the spec is silent): start at the identity pose, so the first warps of an untrained network
         # are small. Small output weights plus q-bias (1, 0, 0, 0); gradients still reach every weight.
         for fc in (self.fc_q, self.fc_t):

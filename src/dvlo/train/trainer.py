@@ -151,7 +151,7 @@ class Trainer(EpochLoop):
 
     def _load(self, path: Path) -> None:
         state = load_state(path)
-        if state["model_config"] != self.model_cfg.to_json():
+        if DVLOConfig.from_json(state["model_config"]) != self.model_cfg:  # as configs: new fields take defaults
             raise DvloInputError(path, "the run's model config differs from the one asked for; resume with the "
                                        "same --config")
         self.model.load_state_dict(state["model"])
