@@ -51,6 +51,8 @@ def train_cmd(
     workers: int = typer.Option(2, "--workers", help="DataLoader worker processes."),
     threads: int = typer.Option(None, "--threads", help="torch threads (default: torch's; 1 is fastest on 2 cores)."),
     seed: int = typer.Option(0, "--seed"),
+    compile_step: bool = typer.Option(False, "--compile", help="torch.compile the training step (minutes to "
+                                      "compile; 1.03x as fast on a 2-core CPU, see docs/performance-log.md)."),
     init: Path = typer.Option(None, "--init", help="Start from this checkpoint's weights (fresh optimiser and "
                               "schedule); its config must match --config."),
     max_steps: int = typer.Option(None, "--max-steps", help="Stop (with a checkpoint) after this many steps."),
@@ -87,7 +89,7 @@ def train_cmd(
             raise DvloInputError(None, "--data is required (the KITTI odometry root to train on)")
         cfg = TrainConfig(
             data=str(data), train=parse_sequences(train), val=parse_sequences(val), model=config, epochs=epochs,
-            batch_size=batch_size, workers=workers, threads=threads, seed=seed,
+            batch_size=batch_size, workers=workers, threads=threads, seed=seed, compile=compile_step,
             init=None if init is None else str(init), max_steps=max_steps, max_minutes=max_minutes,
             checkpoint_every_steps=checkpoint_every, log_every_steps=log_every,
             augment=AugmentConfig(enabled=not no_augment, probability=augment_prob),

@@ -122,6 +122,8 @@ class Trainer(EpochLoop):
         if self.dist.enabled:
             self.ddp = torch.nn.parallel.DistributedDataParallel(
                 self.model, device_ids=[self.dist.local_rank] if self.device.type == "cuda" else None)
+        if cfg.compile:  # the weights stay self.model's: checkpoints and state dicts are the same as eager ones
+            self.ddp = torch.compile(self.ddp)
         self.epoch, self.step_in_epoch, self.global_step = 0, 0, 0
         # Model selection score on the validation sequences: mean t_rel, or ATE where they are all under 100 m.
         self.best_score, self.best_metric = math.inf, None

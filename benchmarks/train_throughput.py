@@ -1,0 +1,130 @@
+"""Training throughput (pairs/s) of `dvlo train` under different ways of using the machine, alternated.
+
+    .venv/bin/python benchmarks/train_throughput.py --data data/sim            # small preset, 2 rounds
+    .venv/bin/python benchmarks/train_throughput.py --data data/sim --modes eager-1x1,ddp-2x1 --rounds 3
+    .venv/bin/python benchmarks/train_throughput.py --data data/sim --json docs/results/train-throughput.json
+
+Each mode is one real `dvlo train` run (its own process, a fresh run folder, `--max-steps`), so the loader, the
+optimiser and DDP's all-reduce are all counted:
+- `eager-1x1`: one process, one torch thread, one loader worker (the recipe of the shipped checkpoint);
+- `eager-1x2`: one process, two torch threads, one loader worker;
+- `ddp-2x1`: two DDP processes under torchrun (gloo), one thread and one loader worker each;
+- `compiled-1x1`: `eager-1x1` with `--compile` (torch.compile, inductor). Its first steps include the compile;
+  inductor's on-disk cache makes a later round's compile shorter.
+The modes run one after another, round after round (the host's drift falls on every mode alike). A mode's
+pairs/s is the median of its logged intervals (`log.csv`, every `--log-every` steps) after the first interval,
+which holds the start-up (and the compile); the time to the first logged interval is reported beside it.
+Each mode's ratio is to `eager-1x1` of the same round, and the table gives the median over rounds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import platform
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+# mode -> (processes, threads per process, extra `dvlo train` flags)
+MODES: dict[str, tuple[int, int, tuple[str, ...]]] = {
+    "eager-1x1": (1, 1, ()),
+    "eager-1x2": (1, 2, ()),
+    "ddp-2x1": (2, 1, ()),
+    "compiled-1x1": (1, 1, ("--compile",)),
+}
+
+
+def run_mode(mode: str, args: argparse.Namespace, out: Path) -> dict:
+    """One `dvlo train` run of `mode` -> its logged pairs/s intervals and wall times."""
+    procs, threads, extra = MODES[mode]
+    train = ["--data", str(args.data), "--train", args.train, "--val", args.val, "--config", args.config,
+             "--batch-size", str(args.batch_size), "--max-steps", str(args.steps), "--log-every", str(args.log_every),
+             "--workers", "1", "--threads", str(threads), "--no-augment", "--max-gap", "2", "--reverse-prob", "0.25",
+             "--out", str(out), *extra]
+    if procs == 1:
+        cmd = [str(BIN / "dvlo"), "train", *train]
+    else:
+        cmd = [str(BIN / "torchrun"), f"--nproc_per_node={procs}", "-m", "dvlo", "train", *train]
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    t0 = time.monotonic()
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    wall = time.monotonic() - t0
+    if done.returncode != 0:
+        raise SystemExit(f"{mode} failed ({done.returncode}):\n{done.stderr[-2000:]}")
+    with open(out / "log.csv", newline="") as f:
+        rates = [float(r["pairs_per_s"]) for r in csv.DictReader(f) if r.get("pairs_per_s")]
+    steady = rates[1:] or rates
+    first_interval_s = args.log_every * args.batch_size * procs / rates[0]
+    return {"pairs_per_s": statistics.median(steady), "intervals": rates, "wall_s": wall,
+            "first_interval_s": first_interval_s}
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=REPO / "data" / "sim", help="KITTI odometry root (simulated)")
+    ap.add_argument("--train", default="00-06")
+    ap.add_argument("--val", default="07", help="unused within --steps (no epoch ends), but dvlo train needs one")
+    ap.add_argument("--config", default="small")
+    ap.add_argument("--batch-size", type=int, default=8)
+    ap.add_argument("--steps", type=int, default=60, help="steps per run (fewer than an epoch: no validation)")
+    ap.add_argument("--log-every", type=int, default=10)
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--modes", default=",".join(MODES))
+    ap.add_argument("--json", type=Path, help="also write the results here (timing.json-style)")
+    args = ap.parse_args(argv)
+    modes = args.modes.split(",")
+    unknown = [m for m in modes if m not in MODES]
+    if unknown:
+        raise SystemExit(f"unknown mode(s) {unknown}; known: {', '.join(MODES)}")
+    import torch
+
+    from dvlo.machine import cpu_name
+
+    rounds: list[dict[str, dict]] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(args.rounds):
+            rounds.append({})
+            for mode in modes:
+                out = Path(tmp) / f"{mode}-{r}"
+                rounds[-1][mode] = run_mode(mode, args, out)
+                shutil.rmtree(out, ignore_errors=True)
+                print(f"round {r + 1}: {mode} {rounds[-1][mode]['pairs_per_s']:.2f} pairs/s", flush=True)
+    base = "eager-1x1" if "eager-1x1" in modes else modes[0]
+    rows = []
+    for mode in modes:
+        rates = [rd[mode]["pairs_per_s"] for rd in rounds]
+        ratios = [rd[mode]["pairs_per_s"] / rd[base]["pairs_per_s"] for rd in rounds]
+        first = [rd[mode]["first_interval_s"] for rd in rounds]
+        rows.append({"mode": mode, "pairs_per_s": statistics.median(rates), "ratio": statistics.median(ratios),
+                     "rounds": rates, "first_interval_s": first})
+    host = f"{cpu_name()}, {os.cpu_count()} CPUs, torch {torch.__version__}, {platform.machine()}"
+    print(f"\n`dvlo train --config {args.config} --batch-size {args.batch_size}`, {args.steps} steps a run, "
+          f"{args.rounds} alternated round(s); {host}\n")
+    print(f"| mode | pairs/s (median) | × {base} | each round | first {args.log_every} steps, s |")
+    print("|---|---|---|---|---|")
+    for row in rows:
+        each = " / ".join(f"{v:.2f}" for v in row["rounds"])
+        first = " / ".join(f"{v:.0f}" for v in row["first_interval_s"])
+        print(f"| {row['mode']} | {row['pairs_per_s']:.2f} | {row['ratio']:.2f} | {each} | {first} |")
+    if args.json:
+        result = {"host": host, "date": time.strftime("%Y-%m-%d"), "config": args.config,
+                  "batch_size": args.batch_size, "steps": args.steps, "rounds": args.rounds, "rows": rows,
+                  "raw": rounds}
+        tmp_json = args.json.with_name(f".{args.json.name}.tmp")
+        tmp_json.parent.mkdir(parents=True, exist_ok=True)
+        tmp_json.write_text(json.dumps(result, indent=2) + "\n")
+        tmp_json.replace(args.json)
+
+
+if __name__ == "__main__":
+    main()
