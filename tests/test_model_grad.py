@@ -1,6 +1,6 @@
-"""One shared check over every config variant (local × global × placement for fused, plus lidar-only):
-the loss reaches every parameter — the image branch and the Local Fuser included, through both frames — and
-nothing is NaN (spec §5, §8: the public code detaches F_L at the Global Fuser)."""
+"""One check over every config variant (local × global × placement for fused, plus lidar-only): the loss reaches
+every parameter, and it reaches each frame's own inputs (the source and the target image and points, checked one by
+one), and nothing is NaN (spec §5, §8: the public code detaches F_L at the Global Fuser)."""
 
 from __future__ import annotations
 
@@ -9,10 +9,12 @@ import itertools
 import numpy as np
 import pytest
 import torch
+from torch import Tensor
 
 from dvlo.data.calib import Calib
 from dvlo.geometry.numpy_se3 import rot_z, se3
 from dvlo.model import DVLO, DVLOConfig, batch_frames
+from dvlo.model.inputs import FrameBatch
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -72,44 +74,63 @@ FUSED = [
                                         ("zeros", "point"))
 ]
 VARIANTS = FUSED + [dict(modality="lidar-only")]
+PAIR_MOTION = se3(rot_z(0.05), np.array([0.8, 0.1, 0.02]))
 
 
-@pytest.fixture(scope="module")
-def pair():
-    cfg = tiny_config()
-    return synthetic_pair(cfg, se3(rot_z(0.05), np.array([0.8, 0.1, 0.02])), seed=1)
+def fresh_leaves(src: FrameBatch, tgt: FrameBatch, fused: bool) -> dict[str, Tensor]:
+    """Mark each frame's inputs as gradient leaves, per frame, so a cut of either frame's path shows on its own."""
+    leaves = {"source points": src.points, "target points": tgt.points}
+    if fused:
+        leaves |= {"source image": src.image, "target image": tgt.image}
+    for x in leaves.values():
+        assert x.is_leaf and x.grad is None  # fresh tensors: nothing accumulated from another case
+        x.requires_grad_(True)
+    return leaves
+
+
+def top_level_modules_with_parameters(model: DVLO) -> set[str]:
+    return {n.split(".")[0] for n, _ in model.named_parameters()}
 
 
 @pytest.mark.parametrize("variant", VARIANTS, ids=lambda v: "-".join(v.values()))
-def test_every_parameter_gets_a_finite_gradient(variant, pair):
+def test_every_parameter_and_each_frames_inputs_get_a_finite_gradient(variant):
     torch.manual_seed(0)
     cfg = tiny_config(**variant)
     model = DVLO(cfg).train()
-    src, tgt, T = pair
-    if cfg.modality == "fused":
-        src.image.requires_grad_(True)
-        tgt.image.requires_grad_(True)
+    fused = cfg.modality == "fused"
+    # Fresh inputs per case: a shared pair's .grad would accumulate and let every case after the first pass.
+    src, tgt, T = synthetic_pair(cfg, PAIR_MOTION, seed=1)
+    leaves = fresh_leaves(src, tgt, fused)
     out = model(src, tgt)
     for q, t in zip(out.quats, out.trans):
         assert torch.isfinite(q).all() and torch.isfinite(t).all()
     loss, _ = model.compute_loss(out, T)
     assert torch.isfinite(loss)
     loss.backward()
+
+    # Every registered parameter is trained...
     missing = [n for n, p in model.named_parameters() if p.grad is None]
     assert not missing, f"no gradient: {missing[:8]}"
     nonfinite = [n for n, p in model.named_parameters() if not torch.isfinite(p.grad).all()]
     assert not nonfinite, nonfinite
     zero = [n for n, p in model.named_parameters() if p.grad.abs().sum() == 0]
     assert not zero, f"zero gradient: {zero[:8]}"
-    if cfg.modality == "fused":
-        assert any(n.startswith("image_branch.") for n, _ in model.named_parameters())
-        assert any(n.startswith("local_fusers.") for n, _ in model.named_parameters())
-        # both frames' images reach the loss: the target path (f2) is the one the public code cuts
-        for img in (src.image, tgt.image):
-            assert img.grad is not None and img.grad.abs().sum() > 0
+    # ...and the parameters checked above are the fusion modules this variant must have (an image branch kept
+    # outside the registered modules would escape the check above, and lidar-only must carry no image weights).
+    modules = top_level_modules_with_parameters(model)
+    image_side = {"image_branch", "local_fusers", "global_fusers"}
+    if fused:
+        must = {"image_branch", "local_fusers"} | ({"global_fusers"} if cfg.global_fusion != "none" else set())
+        assert must <= modules, (must - modules, modules)
     else:
-        assert not any(n.startswith(("image_branch.", "local_fusers.", "global_fusers.")) for n, _ in
-                       model.named_parameters())
+        assert not modules & image_side, modules & image_side
+
+    # Each frame's own inputs reach the loss. The shared weights cannot show a cut of one frame's path (the other
+    # frame still feeds every parameter); the gradient on that frame's image and points does.
+    for name, x in leaves.items():
+        assert x.grad is not None, f"{name}: no gradient reaches it"
+        assert torch.isfinite(x.grad).all(), f"{name}: non-finite gradient"
+        assert x.grad.abs().sum() > 0, f"{name}: zero gradient"
 
 
 def test_image_gradient_through_global_fuser_path_alone():
