@@ -195,3 +195,4 @@ def test_short_training_on_simulated_data_lowers_validation_t_rel(tmp_path_facto
     assert result["global_step"] == 12 * (60 // 4)
     assert after["val_t_rel"] < 0.7 * before["val_t_rel"], (before, after)
     assert after["val_ate"] < 0.5 * before["val_ate"], (before, after)
+    assert after["val_rpe_t"] < 0.7 * before["val_rpe_t"], (before, after)  # pooled per-frame error (m)

@@ -33,6 +33,8 @@ class RunLogger:
             return
         with self.csv_path.open(newline="") as f:
             header, *rows = list(csv.reader(f))
+        # A run keeps the columns it started with (a later version may log more: those go to TensorBoard only).
+        self._fields = header
         kept = [r for r in rows if r and int(r[0]) <= step]
         if len(kept) < len(rows):
             buf = io.StringIO()

@@ -36,7 +36,7 @@ from dvlo.train.sampler import EpochSampler
 from dvlo.train.state import load_state, rng_state, save_state, set_rng_state
 
 LOG_FIELDS = ["epoch", "lr", "loss", "k_x", "k_q"] + [f"l{l}_{k}" for l in range(4) for k in "tq"] + [
-    "pairs_per_s", "val_t_rel", "val_r_rel", "val_ate"]
+    "pairs_per_s", "val_t_rel", "val_r_rel", "val_ate", "val_rpe_t", "val_rpe_r"]
 
 
 def resolve_model_config(spec: str) -> DVLOConfig:
@@ -210,8 +210,12 @@ class Trainer(EpochLoop):
             run = run_sequence(seq, odo, "dvlo", str(self.device), progress=False)
             pairs[seq.name] = (seq.poses, run.poses_cam0)
         self.model.train()
-        m = evaluate_trajectories(pairs)["mean"]
-        return {"val_t_rel": m.get("t_rel"), "val_r_rel": m.get("r_rel"), "val_ate": m.get("ate_rmse")}
+        metrics = evaluate_trajectories(pairs)
+        m, pooled = metrics["mean"], metrics["pooled"]
+        # Beside the devkit's t_rel of few segments, the per-frame RPE pooled over every validation frame pair: a
+        # steadier measure of the learned motion (one 150-frame drive's t_rel swings by points between epochs).
+        return {"val_t_rel": m.get("t_rel"), "val_r_rel": m.get("r_rel"), "val_ate": m.get("ate_rmse"),
+                "val_rpe_t": pooled["rpe_trans_mean"], "val_rpe_r": pooled["rpe_rot_mean"]}
 
     # ---- the loop (dvlo.train.loop) ----------------------------------------------------------------------
     def fit(self) -> dict:
