@@ -8,11 +8,16 @@ alignment, `dvlo.direct_alignment`) and through KISS-ICP, evaluates each with th
 KITTI devkit metric (t_rel, r_rel; "-" where a path is shorter than 100 m), ATE (SE(3)-aligned) and the median
 ms per frame, and prints one markdown table with the machine and thread count. `--raw` adds the five real
 frames of data/kitti/raw-mini after convert-raw (too short for t_rel: ATE and RPE only).
+
+It writes OUT/METHOD/SEQUENCE/{metrics.json, timing.json, SEQUENCE.txt} (and the plots unless `--no-plots`) and
+OUT/summary.json (machine, threads, torch, checkpoint, and the table's rows): the raw output behind the README's
+odometry table (scripts/results_tables.py).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import tempfile
 from pathlib import Path
 
@@ -24,9 +29,16 @@ REPO = Path(__file__).resolve().parents[1]
 RAW_DATE = REPO / "data" / "kitti" / "raw-mini" / "2011_09_26"
 
 
+def repo_relative(path) -> str:
+    """PATH relative to the repository where it lies inside it (so that a committed summary names no home)."""
+    p = Path(path).resolve()
+    return str(p.relative_to(REPO)) if p.is_relative_to(REPO) else str(p)
+
+
 def main() -> None:
     from dvlo.checkpoint import shipped_checkpoint
     from dvlo.data.kitti import KittiOdometrySequence
+    from dvlo.fileio import write_text_atomic
     from dvlo.metrics.report import evaluate_trajectories
     from dvlo.pipeline import COMPARED, make_odometry, run_sequence, write_run
     from dvlo.viz.trajectory_plots import plot_pairs
@@ -38,6 +50,7 @@ def main() -> None:
     ap.add_argument("--raw", action="store_true", help="also the real KITTI raw frames (after convert-raw)")
     ap.add_argument("--out", type=Path, default=Path("out/bench-odometry"))
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--no-plots", action="store_true", help="write no trajectory plots")
     args = ap.parse_args()
     checkpoint = args.checkpoint or shipped_checkpoint()
 
@@ -59,14 +72,27 @@ def main() -> None:
         for name, method, align in COMPARED:
             odo = make_odometry(method, seq.calib, checkpoint, args.device, align=align)
             run = run_sequence(seq, odo, name, args.device)
-            write_run(run, args.out / name)
             pair, out = {seq.name: (seq.poses, run.poses_cam0)}, args.out / name / seq.name
+            write_run(run, out)  # per sequence, so that each sequence keeps its own timing.json
             m = evaluate_trajectories(pair, out)["sequences"][seq.name]
-            plot_pairs(out, pair, label=name)
+            if not args.no_plots:
+                plot_pairs(out, pair, label=name)
             rows.append((seq.name, name, len(seq), m, run.timing()))
 
     def cell(v, fmt):
         return "-" if v is None else format(v, fmt)
+
+    summary = {
+        "machine": cpu_name(),
+        "threads": torch.get_num_threads(),
+        "device": args.device,
+        "torch": torch.__version__,
+        "checkpoint": repo_relative(checkpoint),
+        "rows": [{"sequence": name, "method": method, "frames": n, "path_length": m["path_length"],
+                  "t_rel": m["t_rel"], "r_rel": m["r_rel"], "ate_rmse": m["ate_rmse"],
+                  "ms_per_frame_median": t["ms_per_frame_median"]} for name, method, n, m, t in rows],
+    }
+    write_text_atomic(args.out / "summary.json", json.dumps(summary, indent=2) + "\n")
 
     print(f"\nmachine: {cpu_name()}, {torch.get_num_threads()} torch threads, device {args.device}; "
           f"checkpoint {checkpoint}\n")
