@@ -71,13 +71,14 @@ def sync(device: torch.device) -> None:
 class DvloRunner:
     """One DVLO variant streaming through its own `Odometry` (its own weights, seed 0, and its kept encoding)."""
 
-    def __init__(self, name: str, cfg, calib, device: torch.device, finest_level: int = 0) -> None:
+    def __init__(self, name: str, cfg, calib, device: torch.device, finest_level: int = 0,
+                 compile: bool = False) -> None:
         from dvlo.model import DVLO
         from dvlo.odometry import Odometry
 
         torch.manual_seed(0)
         self.name, self.device = name, device
-        self.odo = Odometry(DVLO(cfg), calib, device, finest_level)
+        self.odo = Odometry(DVLO(cfg), calib, device, finest_level, compile=compile)
         self.fusing = FuserClock(self.odo.model, device) if hasattr(self.odo.model, "local_fusers") else None
 
     def step(self, scan: np.ndarray, image: np.ndarray) -> float:
@@ -195,6 +196,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--quick", action="store_true", help="smoke run: 3 timed frames, 1 warm-up")
+    ap.add_argument("--compile", action="store_true",
+                    help="add a row: the cluster network through torch.compile (Odometry(compile=True)); its "
+                         "compile time is reported and kept out of the timed frames by the warm-up")
     ap.add_argument("--config", choices=("paper", "small"), default="paper", help="model preset (default: paper)")
     ap.add_argument("--malloc", choices=("keep", "default"), default="keep",
                     help="keep: glibc keeps freed memory for reuse, as the dvlo command does "
@@ -228,6 +232,16 @@ def main(argv: list[str] | None = None) -> None:
         DvloRunner("DVLO cluster, exit at l1 (--finest-level 1)", PRESETS[args.config](local_fusion="cluster"),
                    drive.calib, device, finest_level=1),
     ]
+    compile_s = None
+    if args.compile:
+        compiled = DvloRunner(f"DVLO cluster ({args.config}), compiled", PRESETS[args.config](local_fusion="cluster"),
+                              drive.calib, device, compile=True)
+        t0 = time.perf_counter()
+        for i in replay(3, len(scans)):  # compiles both stages (the first frame has no estimate)
+            compiled.step(scans[i], images[i])
+        compile_s = time.perf_counter() - t0
+        compiled.odo.reset()
+        runners.append(compiled)
     counters = cpu_counters()
     dvlo = time_interleaved(runners, scans, images, order, args.warmup)
     # KISS-ICP on its own afterwards, as it runs when deployed: between DVLO steps, whose working set is many times
@@ -250,6 +264,8 @@ def main(argv: list[str] | None = None) -> None:
           + f"; host steal during the timed frames: {format_steal(steal)}")
     if probe:
         print(probe)
+    if compile_s is not None:
+        print(f"torch.compile: the first three frames of the compiled row took {compile_s:.1f} s (the compile)")
     print()
     print("| method | median ms/frame | p90 ms/frame | × the first row (median of per-frame ratios) | "
           "median CPU ms/frame | Local Fusers ms/frame (CPU time; CUDA: events) | "

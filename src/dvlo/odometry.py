@@ -44,7 +44,7 @@ class Odometry:
     """Frame-by-frame DVLO. Holds the previous frame's encoding and the chained poses."""
 
     def __init__(self, model: DVLO, calib: Calib, device: torch.device | str = "cpu", finest_level: int = 0,
-                 alignment: AlignmentConfig | None = None):
+                 alignment: AlignmentConfig | None = None, compile: bool | str = False):
         check_finest_level(finest_level)  # at construction, not at the second step
         self.device = torch.device(device)
         self.finest_level = finest_level  # > 0: stop the refinement early, for speed (see `DVLO.estimate`)
@@ -57,6 +57,14 @@ class Odometry:
         self._prev_align: AlignFrame | None = None
         self._last_motion: np.ndarray | None = None  # the last step's T (frame i−1 -> i−2), the alignment's prior
         self._poses: list[np.ndarray] = []
+        # torch.compile of the two stages (True: inductor; a string names another torch.compile backend), off by
+        # default: on the 2-core CPU it was no faster than eager (docs/performance-log.md). dynamic=True: the scan
+        # size and the valid-centre counts change every frame, which with static shapes recompiles every frame.
+        self._encode, self._estimate = model.encode, model.estimate
+        if compile:
+            backend = "inductor" if compile is True else compile
+            self._encode = torch.compile(model.encode, dynamic=True, backend=backend)
+            self._estimate = torch.compile(model.estimate, dynamic=True, backend=backend)
 
     @classmethod
     def from_checkpoint(
@@ -67,18 +75,19 @@ class Odometry:
         config: DVLOConfig | None = None,
         finest_level: int = 0,
         alignment: AlignmentConfig | None = None,
+        compile: bool | str = False,
     ) -> "Odometry":
         """Load a trained model (`path`), or build a freshly initialised one (`path=None`, paper config unless
         `config` is given). With both, the checkpoint must have been trained with `config`. `finest_level` 1 skips
         the l0 refinement (faster, see `DVLO.estimate`); 0 is the paper's network. `alignment` refines each
         pose by direct image + LiDAR alignment (`dvlo.direct_alignment`, not the paper's); None (the default) leaves
-        it off."""
+        it off. `compile` runs both stages through torch.compile (see `Odometry.__init__`)."""
         calib = calib if isinstance(calib, Calib) else read_calib(calib)
         if path is None:
             model = DVLO(config if config is not None else DVLOConfig.paper())
         else:
             model, _ = load_checkpoint(path, expected_config=config, device=device)
-        return cls(model, calib, device, finest_level, alignment)
+        return cls(model, calib, device, finest_level, alignment, compile)
 
     def reset(self) -> None:
         """Start a new trajectory: the next step returns the identity again."""
@@ -91,10 +100,10 @@ class Odometry:
         with torch.inference_mode():
             batch = batch_frames([scan], None if image is None else [image], self.calib, self.config,
                                  device=self.device)
-            feat = self.model.encode(batch)
+            feat = self._encode(batch)
             T = None  # frame i -> frame i−1
             if self._prev is not None:
-                T = self.model.estimate(feat, self._prev, self.finest_level).matrix[0].double().cpu().numpy()
+                T = self._estimate(feat, self._prev, self.finest_level).matrix[0].double().cpu().numpy()
         align = None if self.aligner is None else self.aligner.frame(scan, image)
         if T is not None and align is not None:
             prior = self._last_motion if self.aligner.config.constant_velocity_start else None

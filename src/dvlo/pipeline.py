@@ -58,10 +58,11 @@ LABELS = {"dvlo": "DVLO", "dvlo-align": "DVLO + direct alignment", "kiss-icp": "
 
 
 def make_odometry(method: str, calib: Calib, checkpoint: str | Path | None = None, device: str = "cpu",
-                  finest_level: int = 0, align: bool = False, alignment: AlignmentConfig | None = None):
-    """A streaming odometry with `.step(scan, image) -> 4x4 LiDAR pose in frame 0` (`finest_level` and
-    `align`, the direct image + LiDAR alignment of `dvlo.direct_alignment` with the settings `alignment`, None: its
-    defaults: DVLO only)."""
+                  finest_level: int = 0, align: bool = False, alignment: AlignmentConfig | None = None,
+                  compile: bool = False):
+    """A streaming odometry with `.step(scan, image) -> 4x4 LiDAR pose in frame 0` (`finest_level`, `compile`
+    and `align`, the direct image + LiDAR alignment of `dvlo.direct_alignment` with the settings `alignment`, None:
+    its defaults: DVLO only)."""
     if method == "kiss-icp":
         from dvlo.baselines.kiss_icp import KissIcpOdometry
 
@@ -71,7 +72,8 @@ def make_odometry(method: str, calib: Calib, checkpoint: str | Path | None = Non
         from dvlo.odometry import Odometry
 
         return Odometry.from_checkpoint(checkpoint, calib=calib, device=device, finest_level=finest_level,
-                                        alignment=(alignment or AlignmentConfig()) if align else None)
+                                        alignment=(alignment or AlignmentConfig()) if align else None,
+                                        compile=compile)
     raise ValueError(f"unknown method {method!r}")
 
 

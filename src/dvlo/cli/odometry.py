@@ -45,6 +45,11 @@ def odometry_cmd(
         "e.g. {\"lidar_grid\": [16, 1800], \"lidar_fov_deg\": [15.0, -15.0]} for a 16-beam scanner; the fields "
         "left out keep their defaults.",
     ),
+    compile_step: bool = typer.Option(
+        False, "--compile",
+        help="DVLO: run the network through torch.compile (minutes to compile; on a 2-core CPU no faster than "
+        "eager, docs/performance-log.md).",
+    ),
 ) -> None:
     """Stream a sequence through the odometry, write DIR/XX.txt and DIR/timing.json, evaluate against GT."""
     from dvlo.data.kitti import KittiOdometrySequence
@@ -68,7 +73,7 @@ def odometry_cmd(
         from dvlo.checkpoint import shipped_checkpoint
 
         checkpoint = shipped_checkpoint()
-    odo = make_odometry(method, seq.calib, checkpoint, device, finest_level, align, alignment)
+    odo = make_odometry(method, seq.calib, checkpoint, device, finest_level, align, alignment, compile_step)
     if method == "dvlo":
         note_cropped_images([seq], odo.config)
     run = run_sequence(seq, odo, method, device, frames)  # run
