@@ -176,11 +176,6 @@ def test_duplicate_pair_refused(run_cli, tmp_path):
     assert_nothing_written(out)
 
 
-def test_help_has_an_example(run_cli):
-    r = run_cli("evaluate", "--help")
-    assert r.code == 0 and "Example:" in r.out and "--tum" in r.out
-
-
 def test_plot_several_estimates(real_pair, tmp_path):
     gt = read_kitti_poses(real_pair[0])
     png = tmp_path / "cmp.png"

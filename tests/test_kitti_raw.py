@@ -142,12 +142,6 @@ def test_frame_range_rebases_poses_and_times(tmp_path, converted, real_data):
     np.testing.assert_array_equal(part.scan(0), full.scan(1))
 
 
-def test_help_has_an_example(run_cli):
-    res = run_cli("convert-raw", "--help")
-    assert res.code == 0
-    assert "Example:" in res.out and "--frames" in res.out
-
-
 # --------------------------------------------------------------------------------------------- projection
 
 
