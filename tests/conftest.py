@@ -64,6 +64,24 @@ def run_cli(capsys):
     return run
 
 
+def assert_real_plot(path: str | Path, min_hw: tuple[int, int] = (300, 400), max_hw: tuple[int, int] = (4000, 6000)):
+    """The file is a PNG that decodes, of a sane size, and holds a drawing: many colours (lines, text, antialiasing)
+    and no single colour over 98 % of it (a blank or flat canvas fails both). Returns the pixels [H, W, 3] uint8."""
+    import numpy as np
+    from PIL import Image
+
+    with Image.open(path) as im:
+        assert im.format == "PNG", im.format
+        px = np.asarray(im.convert("RGB"))
+    h, w, _ = px.shape
+    assert min_hw[0] <= h <= max_hw[0] and min_hw[1] <= w <= max_hw[1], (h, w)
+    packed = (px[..., 0].astype(np.uint32) << 16) | (px[..., 1].astype(np.uint32) << 8) | px[..., 2]  # [H, W]
+    _, counts = np.unique(packed, return_counts=True)
+    assert len(counts) > 16, f"{len(counts)} colours"
+    assert counts.max() < 0.98 * h * w, f"one colour covers {counts.max() / (h * w):.1%}"
+    return px
+
+
 def assert_clean_error(result: CliResult, *fragments: str) -> None:
     """The bad-input contract: exit 2, one line on stderr naming the problem, no traceback."""
     assert result.code == 2, (result.code, result.out, result.err)

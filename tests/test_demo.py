@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from PIL import Image
+
+from conftest import assert_real_plot
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -79,16 +80,7 @@ def test_summary_names_the_three_methods_with_finite_numbers(demo):
 
 def test_figure_is_a_real_plot(demo):
     out, _ = demo
-    with Image.open(out / "demo.png") as im:
-        assert im.format == "PNG"
-        px = np.asarray(im.convert("RGB"))
-    h, w, _ = px.shape
-    assert 800 <= w <= 4000 and 400 <= h <= 3000, (w, h)
-    packed = (px[..., 0].astype(np.uint32) << 16) | (px[..., 1].astype(np.uint32) << 8) | px[..., 2]  # [H, W]
-    colours, counts = np.unique(packed, return_counts=True)
-    # A blank or single-colour canvas fails both: lines, text and axes give many colours and cover a few percent.
-    assert len(colours) > 16, len(colours)
-    assert counts.max() < 0.98 * h * w, counts.max() / (h * w)
+    assert_real_plot(out / "demo.png", min_hw=(400, 800))  # 13 × 6.5 in at 110 dpi: 715 × 1430
 
 
 @pytest.mark.parametrize("method", METHODS)

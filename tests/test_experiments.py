@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import RAW_DATE, RAW_DRIVE, REPO, assert_clean_error
+from conftest import RAW_DATE, RAW_DRIVE, REPO, assert_clean_error, assert_real_plot
 
 from dvlo.checkpoint import load_checkpoint, save_checkpoint
 from dvlo.data.kitti import KittiOdometrySequence
@@ -253,8 +253,7 @@ def test_viz_training_draws_runs_end_to_end(run_cli, tmp_path):
         (run / "log.csv").write_text("\n".join(lines) + "\n")
     r = run_cli("viz", "training", tmp_path / "a", tmp_path / "b", "--out", tmp_path / "curve.png")
     assert r.code == 0, r.err
-    png = (tmp_path / "curve.png").read_bytes()
-    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
+    assert_real_plot(tmp_path / "curve.png")
     assert_clean_error(run_cli("viz", "training", tmp_path / "c", "--out", tmp_path / "x.png"), "log.csv",
                        "no training log")
     assert not (tmp_path / "x.png").exists()

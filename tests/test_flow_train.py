@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import assert_clean_error
+from conftest import assert_clean_error, assert_real_plot
 from test_flow_data import write_things_split
 from test_flow_net import synthetic_sample
 
@@ -129,7 +129,7 @@ def test_train_cli_then_resume_then_plot(run_cli, things, tmp_path):
     png = tmp_path / "fig.png"
     r = run_cli("flow", "plot", "--data", things, "--checkpoint", run / "best.pt", "--out", png)
     assert r.code == 0, r.err
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert_real_plot(png)
 
 
 def test_bad_checkpoints_are_clean_errors(run_cli, things, tmp_path):
