@@ -62,8 +62,26 @@ def test_round_trip_and_lazy_frames(sequence_root):
     np.testing.assert_allclose(f.pose[2, 3], 3.0)
     np.testing.assert_allclose(seq.calib.Tr, TR, atol=1e-15)
     np.testing.assert_allclose(seq.calib.P2, P2, atol=1e-12)
-    # Frames load lazily: nothing but paths until asked.
-    assert not hasattr(seq, "_scans")
+
+
+def test_frames_load_lazily(sequence_root):
+    """Opening a sequence reads no scan or image: each frame is read from disk when asked, and read again (not
+    kept) when asked again. A long sequence must open at once and not fill the memory."""
+    from dvlo.data.kitti import write_scan
+
+    velodyne = sequence_root / "sequences" / "00" / "velodyne"
+    (velodyne / "000004.bin").write_bytes(b"\0" * 15)  # broken before opening: opening must not notice
+    seq = KittiOdometrySequence(sequence_root, "00")
+    with pytest.raises(FrameError, match="not a multiple of 16"):
+        seq.scan(4)
+    # Replaced after opening, and after frame 3 was read once: the next reads see the files as they are now.
+    first = seq.scan(3)
+    new = np.arange(40, dtype=np.float32).reshape(10, 4)
+    write_scan(velodyne / "000003.bin", new)
+    write_scan(velodyne / "000004.bin", new[:5])
+    assert len(first) > 100_000
+    np.testing.assert_array_equal(seq.scan(3), new)
+    np.testing.assert_array_equal(seq[4].scan, new[:5])
 
 
 def test_calib_frame_conversions_round_trip():
