@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ODOM_POSES, assert_clean_error
+from conftest import ODOM_POSES, assert_clean_error, assert_real_plot
 from PIL import Image
 
 from dvlo.geometry.numpy_se3 import rot_y, se3
@@ -68,8 +68,7 @@ def test_happy_path_metrics_png_and_evo(run_cli, real_pair, tmp_path):
     # The table: 2 decimals for t_rel / r_rel, 3 for ATE.
     row = next(l for l in r.out.splitlines() if l.startswith("00 "))
     assert f"{s['t_rel']:.2f}" in row and f"{s['r_rel']:.2f}" in row and f"{s['ate_rmse']:.3f}" in row
-    with Image.open(out / "00.png") as im:
-        assert im.format == "PNG" and im.width > 1000 and im.height > 500
+    assert_real_plot(out / "00.png", min_hw=(500, 1000))
     # evo reads our KITTI file and our TUM file and finds the same positions (and rotations, for TUM).
     kitti = file_interface.read_kitti_poses_file(str(est_path))
     np.testing.assert_allclose(kitti.positions_xyz, est[:, :3, 3], atol=1e-9)
@@ -99,7 +98,8 @@ def test_short_path_says_no_segments_and_never_nan(run_cli, tmp_path):
     assert metrics["mean"]["sequences_used"] == 1 and metrics["mean"]["sequences_total"] == 2
     assert metrics["mean"]["t_rel"] == pytest.approx(metrics["sequences"]["long"]["t_rel"])
     assert metrics["sequences"]["long"]["t_rel"] == pytest.approx(5.0, rel=0.02)
-    assert (out / "short.png").is_file() and (out / "long.png").is_file()
+    assert_real_plot(out / "short.png")
+    assert_real_plot(out / "long.png")
 
 
 def test_estimates_sharing_a_stem_are_named_after_gt(run_cli, tmp_path):

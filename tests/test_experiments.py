@@ -160,7 +160,7 @@ def test_benchmark_end_to_end(run_cli, odom_root, checkpoints, tmp_path):
     b = read_kitti_poses(out / "poses" / "lidar-16" / "kiss-icp" / "13.txt")
     assert not np.allclose(a, b)
     for png in ("trajectories/none_13.png", "trajectories_3d/lidar-16_13.png", "errors_by_length_none.png"):
-        assert (out / png).stat().st_size > 10_000
+        assert_real_plot(out / png)
 
 
 def test_benchmark_bad_input(run_cli, odom_root, checkpoints, tmp_path):

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ODOM_POSES, assert_clean_error
+from conftest import ODOM_POSES, assert_clean_error, assert_real_plot
 from scipy.spatial import cKDTree
 
 from dvlo.data.calib import read_calib
@@ -116,13 +116,10 @@ def test_output_passes_inspect(sim_roots, run_cli):
 
 
 def test_contact_sheet(sim_roots, renderer, tmp_path):
-    from PIL import Image
-
     from dvlo.sim.preview import contact_sheet
 
     png = contact_sheet(sim_roots[0], "00", renderer.world, tmp_path / "sheet.png")
-    with Image.open(png) as im:
-        assert im.format == "PNG" and im.width > 1000 and im.height > 1000
+    assert_real_plot(png, min_hw=(1000, 1000), max_hw=(20_000, 20_000))
 
 
 def _lidar_camera_agreement(root: Path, renderer: FrameRenderer, i: int, Tr: np.ndarray) -> tuple[float, int]:
