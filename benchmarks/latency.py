@@ -37,6 +37,7 @@ before the rows: what a second thread is worth on the host at that moment.
 from __future__ import annotations
 
 import argparse
+import json
 import platform
 import resource
 import sys
@@ -199,6 +200,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--compile", action="store_true",
                     help="add a row: the cluster network through torch.compile (Odometry(compile=True)); its "
                          "compile time is reported and kept out of the timed frames by the warm-up")
+    ap.add_argument("--json", type=Path, help="also write the rows here (timing.json-style, for scripts)")
     ap.add_argument("--config", choices=("paper", "small"), default="paper", help="model preset (default: paper)")
     ap.add_argument("--malloc", choices=("keep", "default"), default="keep",
                     help="keep: glibc keeps freed memory for reuse, as the dvlo command does "
@@ -290,6 +292,19 @@ def main(argv: list[str] | None = None) -> None:
             cells = f"{floor:.1f} | {np.median(dvlo[name].wall) / floor:.1f}"
         print(f"| {name} | {g:.2f} | {cells} |")
     print()
+    if args.json:
+        rows = {name: {"median_ms": float(np.median(m.wall)), "p90_ms": float(np.percentile(m.wall, 90)),
+                       "median_cpu_ms": float(np.median(m.cpu)), "peak_rss_mib": m.rss,
+                       "peak_gpu_mib": None if np.isnan(m.gpu) else m.gpu,
+                       "gflop": gflop.get(name)} for name, m in {**dvlo, **kiss}.items()}
+        result = {"device": str(device), "device_name": torch.cuda.get_device_name(device) if device.type == "cuda"
+                  else cpu_name(), "threads": torch.get_num_threads(), "torch": torch.__version__,
+                  "config": args.config, "frames": args.frames, "warmup": args.warmup, "compile_s": compile_s,
+                  "rows": rows}
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        tmp = args.json.with_name(f".{args.json.name}.tmp")
+        tmp.write_text(json.dumps(result, indent=2) + "\n")
+        tmp.replace(args.json)
     print("| module | cluster | attention | conv | lidar-only |")
     print("|---|---|---|---|---|")
     tables = [dict(param_table(m)) for m in models.values()]
