@@ -17,3 +17,26 @@ def test_resumed_run_keeps_its_csv_columns(tmp_path):
     with (tmp_path / "log.csv").open(newline="") as f:
         rows = list(csv.reader(f))
     assert rows == [["step", "loss"], ["10", "1.0"], ["20", "0.8"]]
+
+
+def test_learning_curves_from_a_run_folder(tmp_path):
+    """`dvlo viz training RUN --curves`: a PNG of validation RPE and t_rel over pairs seen and training hours."""
+    import json
+
+    import numpy as np
+    from PIL import Image
+
+    from dvlo.viz.training_plots import plot_learning_curves
+
+    (tmp_path / "config.json").write_text(json.dumps({"train": {"batch_size": 8}}))
+    log = RunLogger(tmp_path, fields=["pairs_per_s", "val_t_rel", "val_rpe_t"])
+    for step in range(10, 110, 10):
+        log.log(step, {"pairs_per_s": 8.0})
+        if step % 50 == 0:
+            log.log(step, {"val_t_rel": 20.0 - step / 10, "val_rpe_t": 0.3 - step / 1000})
+    log.close()
+    plot_learning_curves(tmp_path, tmp_path / "curves.png")
+    png = np.asarray(Image.open(tmp_path / "curves.png").convert("RGB"))
+    assert png.shape[0] > 300 and png.shape[1] > 800
+    green = (png[..., 1] > 100) & (png[..., 0] < 80) & (png[..., 2] < 80)  # the RPE curve is drawn
+    assert green.sum() > 50

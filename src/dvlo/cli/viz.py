@@ -62,14 +62,23 @@ def training_cmd(
     runs: list[Path] = typer.Argument(..., metavar="RUN...", help="Run folders (with log.csv), in training order."),
     out: Path = typer.Option(..., "--out", metavar="PNG", help="Output PNG."),
     title: str = typer.Option("", "--title"),
+    curves: bool = typer.Option(False, "--curves", help="Instead: validation RPE and t_rel against the pairs seen "
+                                "and the training hours (one run folder, with its config.json)."),
+    processes: int = typer.Option(1, "--processes", min=1, help="With --curves: DDP processes of the run."),
 ) -> None:
     """The training curve: loss terms per level and validation t_rel / r_rel over the steps. Several runs, each
-    started with --init from the one before, are drawn end to end with their boundaries marked."""
-    from dvlo.viz.training_plots import plot_training_log
+    started with --init from the one before, are drawn end to end with their boundaries marked. With --curves, the
+    learning curves of one run."""
+    from dvlo.viz.training_plots import plot_learning_curves, plot_training_log
 
     logs = [r / "log.csv" for r in runs]
     for log in logs:
         if not log.is_file():
             raise DvloInputError(log, "no training log here (is this a `dvlo train` run folder?)")
-    plot_training_log(logs, out, title=title, phase_names=[r.name for r in runs])
+    if curves:
+        if len(runs) != 1 or not (runs[0] / "config.json").is_file():
+            raise DvloInputError(runs[0], "--curves takes one run folder with its config.json")
+        plot_learning_curves(runs[0], out, title=title, processes=processes)
+    else:
+        plot_training_log(logs, out, title=title, phase_names=[r.name for r in runs])
     typer.echo(f"wrote {out}")

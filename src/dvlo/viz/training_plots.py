@@ -63,3 +63,46 @@ def plot_training_log(log_csvs: str | Path | list[str | Path], out_png: str | Pa
         fig.suptitle(title)
     with atomic_path(out_png) as tmp:
         fig.savefig(tmp, dpi=100)
+
+
+def plot_learning_curves(run_dir: str | Path, out_png: str | Path, title: str = "", processes: int = 1) -> None:
+    """Validation against training effort, for one `dvlo train` run folder: the pooled per-frame RPE and the mean
+    t_rel against the pairs seen (left) and against the training wall time (right, the sum of the logged intervals:
+    validation time left out). Pairs per step = batch size × `processes` (config.json has no DDP world size)."""
+    import json
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    run_dir = Path(run_dir)
+    train = json.loads((run_dir / "config.json").read_text())["train"]
+    per_step = train["batch_size"] * processes
+    with (run_dir / "log.csv").open(newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r.get("step")]
+    hours, last_step, clock = {}, 0, 0.0  # step -> training hours up to it
+    for r in rows:
+        step = int(float(r["step"]))
+        if r.get("pairs_per_s"):  # the interval since the last logged rate
+            clock += (step - last_step) * per_step / float(r["pairs_per_s"]) / 3600.0
+            last_step = step
+        hours[step] = clock
+    fig = Figure(figsize=(12, 4.2), layout="constrained")
+    FigureCanvasAgg(fig)
+    for ax, xlabel, x_of in zip(fig.subplots(1, 2), (f"pairs seen (×1000, {per_step} a step)", "training hours"),
+                                (lambda s: s * per_step / 1000.0, lambda s: hours[s])):
+        val = [r for r in rows if r.get("val_rpe_t") or r.get("val_t_rel")]
+        xs = [x_of(int(float(r["step"]))) for r in val]
+        rpe = [float(r["val_rpe_t"]) if r.get("val_rpe_t") else float("nan") for r in val]
+        t_rel = [float(r["val_t_rel"]) if r.get("val_t_rel") else float("nan") for r in val]
+        ax.plot(xs, rpe, "o-", color="tab:green", label="validation RPE (pooled per-frame, m)")
+        ax.set_ylabel("RPE, m", color="tab:green")
+        ax.set_xlabel(xlabel)
+        ax.grid(alpha=0.3)
+        twin = ax.twinx()
+        twin.plot(xs, t_rel, "s--", color="tab:red", label="validation t_rel %")
+        twin.set_ylabel("t_rel %", color="tab:red")
+        ax.legend(handles=ax.get_lines() + twin.get_lines(), fontsize=8, loc="upper right")
+    if title:
+        fig.suptitle(title)
+    with atomic_path(out_png) as tmp:
+        fig.savefig(tmp, dpi=100)
