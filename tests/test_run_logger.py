@@ -28,15 +28,19 @@ def test_learning_curves_from_a_run_folder(tmp_path):
 
     from dvlo.viz.training_plots import plot_learning_curves
 
-    (tmp_path / "config.json").write_text(json.dumps({"train": {"batch_size": 8}}))
-    log = RunLogger(tmp_path, fields=["pairs_per_s", "val_t_rel", "val_rpe_t"])
-    for step in range(10, 110, 10):
-        log.log(step, {"pairs_per_s": 8.0})
-        if step % 50 == 0:
-            log.log(step, {"val_t_rel": 20.0 - step / 10, "val_rpe_t": 0.3 - step / 1000})
-    log.close()
-    plot_learning_curves(tmp_path, tmp_path / "curves.png")
-    png = np.asarray(Image.open(tmp_path / "curves.png").convert("RGB"))
-    assert png.shape[0] > 300 and png.shape[1] > 800
-    green = (png[..., 1] > 100) & (png[..., 0] < 80) & (png[..., 2] < 80)  # the RPE curve is drawn
-    assert green.sum() > 50
+    def green_pixels(run, with_rpe: bool) -> int:
+        run.mkdir()
+        (run / "config.json").write_text(json.dumps({"train": {"batch_size": 8}}))
+        log = RunLogger(run, fields=["pairs_per_s", "val_t_rel", "val_rpe_t"])
+        for step in range(10, 110, 10):
+            log.log(step, {"pairs_per_s": 8.0})
+            if step % 50 == 0:
+                log.log(step, {"val_t_rel": 20.0 - step / 10, "val_rpe_t": 0.3 - step / 1000 if with_rpe else None})
+        log.close()
+        plot_learning_curves(run, run / "curves.png")
+        png = np.asarray(Image.open(run / "curves.png").convert("RGB")).astype(int)
+        assert png.shape[0] > 300 and png.shape[1] > 800
+        return int(((png[..., 1] > 100) & (png[..., 0] < 80) & (png[..., 2] < 80)).sum())  # tab:green
+
+    # the green RPE curve (and its markers) beyond the green axis label both plots have
+    assert green_pixels(tmp_path / "a", True) > green_pixels(tmp_path / "b", False) + 200
