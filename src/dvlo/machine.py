@@ -53,6 +53,24 @@ def keep_freed_memory() -> bool:
     return bool(mallopt(_M_MMAP_THRESHOLD, KEEP_FREED_BYTES)) and bool(mallopt(_M_TRIM_THRESHOLD, KEEP_FREED_BYTES))
 
 
+def flush_denormals() -> bool:
+    """Have the CPU treat denormal floats (|x| < 1.2e-38) as zero, in this thread and the threads it starts later;
+    True if it took effect.
+
+    A trained network makes some: a step of `dvlo train` started from the shipped checkpoint ran at 2.9 pairs/s
+    where a freshly initialised one ran at 7.5, and at 8.7 with denormals flushed (small preset, one thread,
+    2026-12-18, docs/performance-log.md). Arithmetic on denormals takes a slow path in the CPU, tens of times
+    slower. Flushing changes values only below 1.2e-38. Call it before the first parallel op (torch's intra-op
+    threads keep the mode they started with): the `dvlo` command applies it at start unless DVLO_FLUSH_DENORMALS=0;
+    library users call it once. False where the CPU has no such mode.
+    """
+    if os.environ.get("DVLO_FLUSH_DENORMALS", "1") == "0":
+        return False
+    import torch
+
+    return bool(torch.set_flush_denormal(True))
+
+
 def matmul_gflops(threads: int, n: int = 1024, repeats: int = 10) -> float:
     """GFLOP/s of an n×n float32 matmul on `threads` torch threads, the best of `repeats`: what the host's cores
     deliver to dense work right now. Restores torch's thread count.
