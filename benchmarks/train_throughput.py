@@ -10,7 +10,9 @@ optimiser and DDP's all-reduce are all counted:
 - `eager-1x2`: one process, two torch threads, one loader worker;
 - `ddp-2x1`: two DDP processes under torchrun (gloo), one thread and one loader worker each;
 - `compiled-1x1`: `eager-1x1` with `--compile` (torch.compile, inductor). Its first steps include the compile;
-  inductor's on-disk cache makes a later round's compile shorter.
+  inductor's on-disk cache makes a later round's compile shorter;
+- `denormals-1x1`: `eager-1x1` with DVLO_FLUSH_DENORMALS=0, the code as it ran before 2026-12-18 (denormal floats
+  on the CPU's slow path). With `--init` a trained checkpoint, where they matter.
 The modes run one after another, round after round (the host's drift falls on every mode alike). A mode's
 pairs/s is the median of its logged intervals (`log.csv`, every `--log-every` steps) after the first interval,
 which holds the start-up (and the compile); the time to the first logged interval is reported beside it.
@@ -35,27 +37,28 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 
-# mode -> (processes, threads per process, extra `dvlo train` flags)
-MODES: dict[str, tuple[int, int, tuple[str, ...]]] = {
-    "eager-1x1": (1, 1, ()),
-    "eager-1x2": (1, 2, ()),
-    "ddp-2x1": (2, 1, ()),
-    "compiled-1x1": (1, 1, ("--compile",)),
+# mode -> (processes, threads per process, extra `dvlo train` flags, extra environment)
+MODES: dict[str, tuple[int, int, tuple[str, ...], dict[str, str]]] = {
+    "eager-1x1": (1, 1, (), {}),
+    "eager-1x2": (1, 2, (), {}),
+    "ddp-2x1": (2, 1, (), {}),
+    "compiled-1x1": (1, 1, ("--compile",), {}),
+    "denormals-1x1": (1, 1, (), {"DVLO_FLUSH_DENORMALS": "0"}),  # as before 2026-12-18: denormals not flushed
 }
 
 
 def run_mode(mode: str, args: argparse.Namespace, out: Path) -> dict:
     """One `dvlo train` run of `mode` -> its logged pairs/s intervals and wall times."""
-    procs, threads, extra = MODES[mode]
+    procs, threads, extra, extra_env = MODES[mode]
     train = ["--data", str(args.data), "--train", args.train, "--val", args.val, "--config", args.config,
              "--batch-size", str(args.batch_size), "--max-steps", str(args.steps), "--log-every", str(args.log_every),
              "--workers", "1", "--threads", str(threads), "--no-augment", "--max-gap", "2", "--reverse-prob", "0.25",
-             "--out", str(out), *extra]
+             "--out", str(out), *extra, *(["--init", str(args.init)] if args.init else [])]
     if procs == 1:
         cmd = [str(BIN / "dvlo"), "train", *train]
     else:
         cmd = [str(BIN / "torchrun"), f"--nproc_per_node={procs}", "-m", "dvlo", "train", *train]
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), **extra_env}
     t0 = time.monotonic()
     done = subprocess.run(cmd, env=env, capture_output=True, text=True)
     wall = time.monotonic() - t0
@@ -78,6 +81,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--steps", type=int, default=60, help="steps per run (fewer than an epoch: no validation)")
     ap.add_argument("--log-every", type=int, default=10)
+    ap.add_argument("--init", type=Path, help="start every run from this checkpoint's weights (e.g. the shipped "
+                    "src/dvlo/assets/dvlo.pt: a trained network makes denormal floats, a fresh one hardly any)")
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--modes", default=",".join(MODES))
     ap.add_argument("--json", type=Path, help="also write the results here (timing.json-style)")
@@ -108,7 +113,8 @@ def main(argv: list[str] | None = None) -> None:
         rows.append({"mode": mode, "pairs_per_s": statistics.median(rates), "ratio": statistics.median(ratios),
                      "rounds": rates, "first_interval_s": first})
     host = f"{cpu_name()}, {os.cpu_count()} CPUs, torch {torch.__version__}, {platform.machine()}"
-    print(f"\n`dvlo train --config {args.config} --batch-size {args.batch_size}`, {args.steps} steps a run, "
+    init = f", --init {args.init}" if args.init else ", fresh weights"
+    print(f"\n`dvlo train --config {args.config} --batch-size {args.batch_size}`{init}, {args.steps} steps a run, "
           f"{args.rounds} alternated round(s); {host}\n")
     print(f"| mode | pairs/s (median) | × {base} | each round | first {args.log_every} steps, s |")
     print("|---|---|---|---|---|")
@@ -118,7 +124,8 @@ def main(argv: list[str] | None = None) -> None:
         print(f"| {row['mode']} | {row['pairs_per_s']:.2f} | {row['ratio']:.2f} | {each} | {first} |")
     if args.json:
         result = {"host": host, "date": time.strftime("%Y-%m-%d"), "config": args.config,
-                  "batch_size": args.batch_size, "steps": args.steps, "rounds": args.rounds, "rows": rows,
+                  "batch_size": args.batch_size, "steps": args.steps, "rounds": args.rounds,
+                  "init": None if args.init is None else str(args.init), "rows": rows,
                   "raw": rounds}
         tmp_json = args.json.with_name(f".{args.json.name}.tmp")
         tmp_json.parent.mkdir(parents=True, exist_ok=True)
