@@ -6,7 +6,7 @@
 # validation: 07 (seed 1, the trainer's selector of runs 1-4), 19 and 25 (seeds 2001-2002, added after run 3 to
 # choose between runs; `--val 07,19,25`) and 39-42 (seeds 2003-2006, added for run 16); 43-48 training (run 17).
 # Test: 21-24, seeds 3001-3004, used by no training run and no choice.
-# 5550 training, 1050 validation and 800 test frames: about 45 minutes for all on the 2-core AMD host of 2026-12-17
+# 5550 training, 1050 validation, 800 retired-test (21-24) and 1400 test (50-56) frames: about 45 minutes for all on the 2-core AMD host of 2026-12-17
 # (2 workers; tunnels and highways render at 3-4 frames/s, towns at 2-3).
 set -euo pipefail
 TRAIN=${1:-data/sim}
@@ -31,11 +31,12 @@ done
 # More training variety (run 1 overfit 00-10): stretches of the real trajectories further in, with the turns the
 # first 150 frames lack (START is a 0-based frame index).
 # Run 4 (its 3-finetune start had begun to overfit 2700 frames) added 26-29 and 33, again stretches further in.
-replay() {  # replay ROOT SEQ SOURCE START PRESET SEED
+replay() {  # replay ROOT SEQ SOURCE START PRESET SEED [FRAMES, default 150]
+  local frames=${7:-150}
   if [ ! -f "$1/poses/$2.txt" ]; then
     slice=$(mktemp)
-    sed -n "$(($4 + 1)),$(($4 + 150))p" "$POSES/$3.txt" > "$slice"
-    "$DVLO" simulate --out "$1" --sequences "$2" --frames 150 --seed "$6" --preset "$5" --trajectory "$slice" \
+    sed -n "$(($4 + 1)),$(($4 + frames))p" "$POSES/$3.txt" > "$slice"
+    "$DVLO" simulate --out "$1" --sequences "$2" --frames "$frames" --seed "$6" --preset "$5" --trajectory "$slice" \
       --workers 2
     rm -f "$slice"
   fi
@@ -74,6 +75,20 @@ done
 replay "$TRAIN" 47 01 750 highway 1
 replay "$TRAIN" 48 00 4300 highway 1
 for spec in 21:3001:urban 22:3002:suburban 23:3003:highway 24:3004:tunnel; do
+  IFS=: read -r seq seed preset <<< "$spec"
+  [ -f "$TEST/poses/$seq.txt" ] || "$DVLO" simulate --out "$TEST" --sequences "$seq" --frames 200 --seed "$seed" \
+    --preset "$preset" --workers 2
+done
+# The test set of 2026-12-18 (21-24 guided choices of the direct alignment, so they are validation now): seeds
+# 4001-4007, used nowhere else. 50-53 replay 200-frame stretches of KITTI 00, 02, 05, 03 that no other sequence
+# replays, with the sharpest turning of what is left (202°, 252°, 190°, 59° of heading change); 54, 55 drive the
+# bicycle model (highway, tunnel); 56 replays KITTI 01's highway from frame 200. Evaluated once per shipped checkpoint.
+for spec in 50:00:2800:urban:4001 51:02:2500:suburban:4002 52:05:750:mixed:4003 53:03:600:suburban:4004 \
+    56:01:200:highway:4007; do
+  IFS=: read -r seq src start preset seed <<< "$spec"
+  replay "$TEST" "$seq" "$src" "$start" "$preset" "$seed" 200
+done
+for spec in 54:4005:highway 55:4006:tunnel; do
   IFS=: read -r seq seed preset <<< "$spec"
   [ -f "$TEST/poses/$seq.txt" ] || "$DVLO" simulate --out "$TEST" --sequences "$seq" --frames 200 --seed "$seed" \
     --preset "$preset" --workers 2
