@@ -23,7 +23,9 @@ REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "docs" / "results"
 DOCUMENTS = ("README.md", "MODEL_CARD.md")
 
-HELD_OUT = (("21", "urban"), ("22", "suburban"), ("23", "highway"), ("24", "tunnel"))
+HELD_OUT = (("21", "urban"), ("22", "suburban"), ("23", "highway"), ("24", "tunnel"))  # seen since 2026-12-18
+TEST = (("50", "urban, turns"), ("51", "suburban, turns"), ("52", "mixed, turns"), ("53", "suburban"),
+        ("54", "highway"), ("55", "tunnel"), ("56", "highway, KITTI 01"))  # the test set of 2026-12-18
 METHODS = ("dvlo", "dvlo-align", "kiss-icp")  # dvlo.pipeline.COMPARED, in its order
 LABELS = {"dvlo": "DVLO", "dvlo-align": "DVLO + direct alignment", "kiss-icp": "KISS-ICP"}
 VARIANTS = ("fused", "lidar-only", "lof-only", "gof-only", "attention", "conv")
@@ -98,14 +100,12 @@ def run_info(folder: str, threads: str) -> dict:
 
 # ---- the tables ------------------------------------------------------------------------------------------------
 
-def odometry_table() -> list[str]:
-    """Held-out 21-24 and the real raw frames: the shipped checkpoint, with --align, and KISS-ICP."""
-    folder = "heldout-odometry"
+def odometry_table(folder: str = "heldout-odometry", sequences=HELD_OUT, raw: bool = True) -> list[str]:
+    """Simulated sequences (and the real raw frames): the shipped checkpoint, with --align, and KISS-ICP."""
     root = RESULTS / folder
-    metrics = {(m, s): read_json(root / m / s / "metrics.json")["sequences"][s]
-               for m in METHODS for s in [q for q, _ in HELD_OUT] + ["raw0013"]}
-    timing = {(m, s): read_json(root / m / s / "timing.json") for m in METHODS
-              for s in [q for q, _ in HELD_OUT] + ["raw0013"]}
+    names = [q for q, _ in sequences] + (["raw0013"] if raw else [])
+    metrics = {(m, s): read_json(root / m / s / "metrics.json")["sequences"][s] for m in METHODS for s in names}
+    timing = {(m, s): read_json(root / m / s / "timing.json") for m in METHODS for s in names}
     summary = read_json(root / "summary.json")
     kiss = read_json(root / "run.json")["versions"]["kiss-icp"]
 
@@ -121,17 +121,20 @@ def odometry_table() -> list[str]:
         return ", ".join(f"{timing[(m, seq)]['ms_per_frame_median']:.1f}" for m in METHODS)
 
     rows = []
-    for seq, preset in HELD_OUT:
+    for seq, preset in sequences:
         rows.append([f"{seq} {preset}"] + cells(seq, (("t_rel", 2), ("r_rel", 2), ("ate_rmse", 3))) + [ms(seq)])
     means = []
     for key in ("t_rel", "r_rel"):
-        means.append([sum(metrics[(m, s)][key] for s, _ in HELD_OUT) / len(HELD_OUT) for m in METHODS])
+        means.append([sum(metrics[(m, s)][key] for s, _ in sequences) / len(sequences) for m in METHODS])
     mean_cells = {m: [] for m in METHODS}
     for vals in means:
         for m, v, b in zip(METHODS, vals, best_of(vals, 2)):
             mean_cells[m].append(bold_if(fmt(v, 2), b))
-    rows.append(["mean 21-24 (t_rel / r_rel)"] + [" / ".join(mean_cells[m]) for m in METHODS] + [""])
-    rows.append(["real KITTI raw 0013, 5 frames (ATE only)"] + cells("raw0013", (("ate_rmse", 3),)) + [ms("raw0013")])
+    rows.append([f"mean {sequences[0][0]}-{sequences[-1][0]} (t_rel / r_rel)"] + [" / ".join(mean_cells[m]) for m in METHODS]
+                + [""])
+    if raw:
+        rows.append(["real KITTI raw 0013, 5 frames (ATE only)"] + cells("raw0013", (("ate_rmse", 3),))
+                    + [ms("raw0013")])
     header = ["sequence", "DVLO (the network)", "+ `--align`", f"KISS-ICP {kiss}",
               "ms a frame: DVLO, + align, KISS-ICP"]
     run = run_info(folder, f"{summary['threads']} thread{'s' * (summary['threads'] != 1)}")
@@ -223,20 +226,18 @@ def degradation_table() -> list[str]:
 
 
 def flow_table() -> list[str]:
-    """Scene flow on held-out simulated sequence 02: zero flow (rerun) and the two fusions (as reported)."""
+    """Scene flow on held-out simulated sequence 02: zero flow. The two trained fusions have no raw output (their
+    2026-12-13 numbers, in `flow-sim/reported-2026-12-13.json`, stay out of the README until they are rerun)."""
     folder = "flow-sim"
     zero = read_json(RESULTS / folder / "zero" / "metrics.json")
-    reported = read_json(RESULTS / folder / "reported-2026-12-13.json")
 
     def row(name: str, m: dict) -> list[str]:
         return [name, fmt(m["epe2d"], 2), f"{100 * m['acc1px']:.2f} %", fmt(m["epe3d"], 3), fmt(m["epe3d_noc"], 3),
                 f"{100 * m['acc05']:.2f} %"]
 
-    rows = [row("zero flow", zero)] + [row(f"{r['predictor']} (reported {reported['date']}, no raw output)", r)
-                                       for r in reported["rows"]]
     run = run_info(folder, "1 thread")
-    return table(["predictor", "EPE2D px", "ACC1px", "EPE3D m", "EPE3D noc m", "ACC.05"], rows) + [
-        "", f"Zero flow: {source_line(folder, run)} The two trained rows: {reported['source']}"]
+    return table(["predictor", "EPE2D px", "ACC1px", "EPE3D m", "EPE3D noc m", "ACC.05"], [row("zero flow", zero)]) + [
+        "", f"Zero flow: {source_line(folder, run)}"]
 
 
 TABLES = {  # in the README's order
