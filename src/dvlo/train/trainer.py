@@ -123,7 +123,10 @@ class Trainer(EpochLoop):
             self.ddp = torch.nn.parallel.DistributedDataParallel(
                 self.model, device_ids=[self.dist.local_rank] if self.device.type == "cuda" else None)
         if cfg.compile:  # the weights stay self.model's: checkpoints and state dicts are the same as eager ones
-            self.ddp = torch.compile(self.ddp)
+            # Static shapes: with dynamo's automatic dynamic shapes the Local Fuser's changing centre counts made
+            # inductor fail (ValueRangeError, torch 2.13.0); static, those graphs recompile up to dynamo's limit and
+            # then run eagerly.
+            self.ddp = torch.compile(self.ddp, dynamic=False)
         self.epoch, self.step_in_epoch, self.global_step = 0, 0, 0
         # Model selection score on the validation sequences: mean t_rel, or ATE where they are all under 100 m.
         self.best_score, self.best_metric = math.inf, None
