@@ -84,7 +84,12 @@ def assert_real_plot(path: str | Path, min_hw: tuple[int, int] = (300, 400), max
 
 def assert_clean_error(result: CliResult, *fragments: str) -> None:
     """The bad-input contract: exit 2, one line on stderr naming the problem, no traceback."""
-    assert result.code == 2, (result.code, result.out, result.err)
+    assert_one_line_exit(result, 2, *fragments)
+
+
+def assert_one_line_exit(result: CliResult, code: int, *fragments: str) -> None:
+    """Exit `code`, one line on stderr holding every fragment, no traceback."""
+    assert result.code == code, (result.code, result.out, result.err)
     lines = [l for l in result.err.strip().splitlines() if l.strip()]
     assert len(lines) == 1, result.err
     assert "Traceback" not in result.err

@@ -5,16 +5,14 @@ Command modules import heavy libraries (torch, matplotlib) inside the command, s
 
 from __future__ import annotations
 
+import os
 import sys
 from typing import NoReturn
 
+import typer
+
 from dvlo.cli.app import app
 from dvlo.errors import DvloInputError
-
-try:  # typer 0.2x carries its own copy of click; older typers use the click package
-    from typer._click import exceptions as click_errors
-except ImportError:  # pragma: no cover - depends on the installed typer
-    from click import exceptions as click_errors
 
 # Subcommands: importing a module registers its commands on `app`.
 from dvlo.cli import inspect as _inspect  # noqa: E402,F401
@@ -35,25 +33,38 @@ def _fail(message: str, code: int = 2) -> NoReturn:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Entry point: bad input and usage errors (an unknown option, a bad value) become one line on stderr, exit 2.
+    """Entry point: bad input and usage errors (an unknown option, a bad value) become one line on stderr, exit 2;
+    any other error one line, exit 1, with the traceback only under `dvlo --debug ...` or DVLO_DEBUG=1.
 
     Click would print a usage block, a hint and the error on three lines; here the line names the command and says
-    where the help is. `dvlo` alone still prints the help.
+    where the help is. `dvlo` alone still prints the help. Only typer's public names are used: typer 0.29 carries
+    its own copy of click, whose errors (usage, bad parameter, a bare `dvlo`) all derive from
+    `typer.TyperException` (pyproject pins the tested typer range).
     """
+    args = list(sys.argv[1:] if argv is None else argv)
+    debug = os.environ.get("DVLO_DEBUG", "0") == "1"
+    if args[:1] == ["--debug"]:
+        debug, args = True, args[1:]
     try:
-        code = app(args=argv, prog_name="dvlo", standalone_mode=False)
+        code = app(args=args, prog_name="dvlo", standalone_mode=False)
     except DvloInputError as e:
         _fail(f"dvlo: error: {e}")
-    except getattr(click_errors, "NoArgsIsHelpError", ()) as e:  # click >= 8.2 raises for a bare `dvlo`
-        e.show()
-        sys.exit(e.exit_code)
-    except click_errors.UsageError as e:
-        command = e.ctx.command_path if e.ctx is not None else "dvlo"
-        _fail(f"{command}: error: {e.format_message()} ('{command} --help' lists the options)", e.exit_code)
-    except click_errors.ClickException as e:
-        _fail(f"dvlo: error: {e.format_message()}", e.exit_code)
-    except click_errors.Abort:  # Ctrl-D at a prompt
+    except typer.Abort:  # Ctrl-D at a prompt
         _fail("Aborted!", 1)
+    except typer.TyperException as e:
+        ctx = getattr(e, "ctx", None)  # usage errors name their command
+        if type(e).__name__ == "NoArgsIsHelpError":  # a bare `dvlo` (click >= 8.2): the help, as before
+            e.show()
+            sys.exit(e.exit_code)
+        if ctx is not None:
+            _fail(f"{ctx.command_path}: error: {e.format_message()} ('{ctx.command_path} --help' lists the options)",
+                  e.exit_code)
+        _fail(f"dvlo: error: {e.format_message()}", getattr(e, "exit_code", 1))
+    except Exception as e:  # a bug or an unforeseen fault: one line, the traceback on request
+        if debug:
+            raise
+        _fail(f"dvlo: internal error: {type(e).__name__}: {e} (run `dvlo --debug ...` or set DVLO_DEBUG=1 for the "
+              "traceback)", 1)
     # Exit as standalone typer does, 0 on success: callers (tests, torchrun workers) see a SystemExit either way.
     # Outside standalone mode typer.Exit(code) and Ctrl-C (130) come back as the return value.
     sys.exit(code if isinstance(code, int) else 0)
