@@ -161,6 +161,21 @@ def demo_table() -> list[str]:
         "", source_line(folder, run)]
 
 
+def latency_table() -> list[str]:
+    """`benchmarks/latency.py --json`: the streaming step of each network at the paper size, and KISS-ICP."""
+    folder = "latency"
+    lat = read_json(RESULTS / folder / "latency.json")
+    rows = [[name, fmt(r["median_ms"], 1), fmt(r["p90_ms"], 1), fmt(r["median_cpu_ms"], 1),
+             "-" if r["gflop"] is None else fmt(r["gflop"], 2), f"{r['peak_rss_mib']:.0f}"]
+            for name, r in lat["rows"].items()]
+    threads = lat["threads"]
+    run = run_info(folder, f"{threads} thread{'s' * (threads != 1)}")
+    intro = (f"Batch 1, {lat['config']} config, fresh weights (seed 0), {lat['frames']} timed frames after "
+             f"{lat['warmup']} warm-up, the DVLO rows interleaved frame by frame; on {lat['device']}:")
+    return [intro, ""] + table(["method", "median ms a frame", "p90 ms", "median CPU ms", "GFLOP a frame",
+                                "peak RSS MiB"], rows) + ["", source_line(folder, run)]
+
+
 def _benchmark_run() -> dict:
     return read_json(RESULTS / "benchmark-run.json")
 
@@ -243,6 +258,7 @@ def flow_table() -> list[str]:
 TABLES = {  # in the README's order
     "odometry": odometry_table,
     "demo": demo_table,
+    "latency": latency_table,
     "variants": variants_table,
     "ablation-accuracy": ablation_accuracy_table,
     "degradation": degradation_table,
