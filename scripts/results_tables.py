@@ -161,6 +161,31 @@ def demo_table() -> list[str]:
         "", source_line(folder, run)]
 
 
+def real_drive_table() -> list[str]:
+    """Real KITTI raw drive 0009 (validation only): per-frame RPE and ATE of the three methods."""
+    folder = "raw-0009"
+    metrics = {m: read_json(RESULTS / folder / m / "metrics.json")["sequences"]["09"] for m in METHODS}
+    timing = {m: read_json(RESULTS / folder / m / "timing.json") for m in METHODS}
+    cols = (("rpe_trans_mean", 3), ("rpe_rot_mean", 3), ("ate_rmse", 3))
+    best = {k: dict(zip(METHODS, best_of([metrics[m][k] for m in METHODS], d))) for k, d in cols}
+    kiss = metrics["kiss-icp"]
+    rows = [[LABELS[m]] + [bold_if(fmt(metrics[m][k], d), best[k][m]) for k, d in cols]
+            + [f"{metrics[m]['rpe_trans_mean'] / kiss['rpe_trans_mean']:.2f} / "
+               f"{metrics[m]['rpe_rot_mean'] / kiss['rpe_rot_mean']:.2f}", f"{timing[m]['ms_per_frame_median']:.1f}"]
+            for m in METHODS]
+    first = metrics["dvlo"]
+    run = run_info(folder, "1 thread")
+    intro = (f"KITTI raw 2011_09_26_drive_0009, frames 0-{first['frames'] - 1} ({first['path_length']:.0f} m, real, "
+             "not motion-compensated; validation only, never trained on):")
+    return [intro, ""] + table(["method", "RPE m a frame", "RPE ° a frame", "ATE m", "RPE ÷ KISS-ICP's (t / r)",
+                                "ms a frame"], rows) + ["", source_line(folder, run)]
+
+
+def test_table() -> list[str]:
+    """The test set of 2026-12-18 (50-56): the shipped checkpoint, with --align, and KISS-ICP, evaluated once."""
+    return odometry_table("test-2026-12-18", TEST, raw=False)
+
+
 def latency_table() -> list[str]:
     """`benchmarks/latency.py --json`: the streaming step of each network at the paper size, and KISS-ICP."""
     folder = "latency"
@@ -257,6 +282,7 @@ def flow_table() -> list[str]:
 
 TABLES = {  # in the README's order
     "odometry": odometry_table,
+    "real-0009": real_drive_table,
     "demo": demo_table,
     "latency": latency_table,
     "variants": variants_table,
