@@ -158,7 +158,7 @@ def test_learning_rate_schedule():
 
 
 @pytest.mark.slow
-def test_short_training_on_simulated_data_lowers_validation_t_rel(tmp_path_factory, one_thread):
+def test_short_training_on_simulated_data_lowers_validation_errors(tmp_path_factory, one_thread):
     """A few hundred pairs of reduced-resolution simulated highway driving: training must beat the untrained net.
 
     Slow (about 3-5 minutes on 2 cores: the simulator and 180 steps); run with `make test-slow`.
@@ -193,6 +193,9 @@ def test_short_training_on_simulated_data_lowers_validation_t_rel(tmp_path_facto
     after = trainer.validate()
     assert before["val_t_rel"] is not None and after["val_t_rel"] is not None
     assert result["global_step"] == 12 * (60 // 4)
-    assert after["val_t_rel"] < 0.7 * before["val_t_rel"], (before, after)
+    # The steady measures carry the check: the pooled per-frame RPE (1.99 -> 0.13 m on the Intel Xeon host,
+    # 2026-12-18) and the ATE (40 -> 10.6 m). The t_rel of a drive just over 100 m rests on one or two segments: it
+    # must fall, but by how much is a coin toss between hosts (0.77x there, under 0.4x on the AMD host).
+    assert after["val_rpe_t"] < 0.3 * before["val_rpe_t"], (before, after)
     assert after["val_ate"] < 0.5 * before["val_ate"], (before, after)
-    assert after["val_rpe_t"] < 0.7 * before["val_rpe_t"], (before, after)  # pooled per-frame error (m)
+    assert after["val_t_rel"] < before["val_t_rel"], (before, after)
