@@ -1,33 +1,47 @@
-"""Process settings the `dvlo` command applies at start (dvlo.machine)."""
+"""Denormal floats are flushed while the network runs, and only then (dvlo.machine.denormals_flushed)."""
 
+import os
 import subprocess
 import sys
 
+import pytest
 
-def _run(code: str, env_extra: dict | None = None) -> str:
-    import os
+# A fresh interpreter each: the mode is per thread and outlives a test.
+PROBE = """
+import numpy as np, torch
+from dvlo.data.calib import Calib
+from dvlo.model import DVLO, DVLOConfig
+from dvlo.odometry import Odometry
 
-    env = {**os.environ, **(env_extra or {})}
-    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
+def denormal_product() -> float:  # 0.0 where denormals are flushed
+    return float(torch.tensor([1e-39]) * 1.0)
+
+torch.manual_seed(0)
+model = DVLO(DVLOConfig.small(modality="lidar-only"))
+seen = []
+encode = model.encode
+model.encode = lambda batch: (seen.append(denormal_product()), encode(batch))[1]
+K = np.array([[350.0, 0, 310], [0, 350.0, 94], [0, 0, 1]])
+T = np.array([[0.0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]])
+odo = Odometry(model, Calib.single_camera(K, T))
+scan = np.random.default_rng(0).uniform(-20, 20, (4000, 3)).astype(np.float32)
+odo.step(scan)
+print(seen[0], denormal_product())
+"""
 
 
-# A fresh interpreter each: the mode is per thread and process-wide, and this test process may have set it.
-CLI_THEN_DENORMAL = (
-    "import torch\n"
-    "from dvlo.cli import main\n"
-    "try:\n"
-    "    main(['evaluate', '--gt', 'missing.txt', '--est', 'missing.txt', '--out', 'unused'])\n"
-    "except SystemExit:\n"
-    "    pass\n"
-    "torch.set_num_threads(2)\n"
-    "x = torch.full((100_000,), 1e-39)\n"  # denormal
-    "print(float((x * 1.0).abs().max()))\n"  # 2 threads: the intra-op workers too
-)
+@pytest.mark.parametrize("env, inside", [({}, 0.0), ({"DVLO_FLUSH_DENORMALS": "0"}, None)])
+def test_odometry_step_flushes_denormals_inside_only(env, inside):
+    out = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, check=True,
+                         env={**os.environ, **env}).stdout.split()
+    during, after = map(float, out)
+    assert after > 0.0  # outside the step IEEE arithmetic again (scipy relies on it)
+    assert (during == 0.0) if inside == 0.0 else during > 0.0
 
 
-def test_dvlo_command_flushes_denormals():
-    assert float(_run(CLI_THEN_DENORMAL).strip()) == 0.0
-
-
-def test_flushing_can_be_turned_off():
-    assert float(_run(CLI_THEN_DENORMAL, {"DVLO_FLUSH_DENORMALS": "0"}).strip()) > 0.0
+def test_simulator_builds_the_road_that_crashed_under_flushed_denormals(tmp_path):
+    """Flushing for the whole `dvlo` process made scipy's cKDTree segfault on this seed's road (2026-12-18)."""
+    done = subprocess.run([sys.executable, "-m", "dvlo", "simulate", "--out", str(tmp_path), "--sequences", "54",
+                           "--frames", "2", "--seed", "4005", "--preset", "highway", "--workers", "1"],
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]

@@ -6,6 +6,7 @@ import ctypes
 import ctypes.util
 import os
 import platform
+from contextlib import contextmanager
 from pathlib import Path
 from typing import NamedTuple
 
@@ -53,22 +54,36 @@ def keep_freed_memory() -> bool:
     return bool(mallopt(_M_MMAP_THRESHOLD, KEEP_FREED_BYTES)) and bool(mallopt(_M_TRIM_THRESHOLD, KEEP_FREED_BYTES))
 
 
-def flush_denormals() -> bool:
-    """Have the CPU treat denormal floats (|x| < 1.2e-38) as zero, in this thread and the threads it starts later;
-    True if it took effect.
+_flush_depth = 0  # nesting of denormals_flushed()
 
-    A trained network makes some: a step of `dvlo train` started from the shipped checkpoint ran at 2.9 pairs/s
-    where a freshly initialised one ran at 7.5, and at 8.7 with denormals flushed (small preset, one thread,
-    2026-12-18, docs/performance-log.md). Arithmetic on denormals takes a slow path in the CPU, tens of times
-    slower. Flushing changes values only below 1.2e-38. Call it before the first parallel op (torch's intra-op
-    threads keep the mode they started with): the `dvlo` command applies it at start unless DVLO_FLUSH_DENORMALS=0;
-    library users call it once. False where the CPU has no such mode.
+
+@contextmanager
+def denormals_flushed():
+    """Within the block the CPU treats denormal floats (|x| < 1.2e-38) as zero; after it, as IEEE says again.
+
+    A trained network makes denormals, and the CPU computes them on a slow path tens of times slower: a step of
+    `dvlo train` from the shipped checkpoint ran at 2.9 pairs/s, and at 8.8 with them flushed; streaming it took
+    105 ms a frame against 70-79, the poses bit-identical (small preset, one thread, 2026-12-18,
+    docs/performance-log.md). `Odometry.step` and the training step run in this block. Only there: flushing for the
+    whole process made scipy's cKDTree crash (a segmentation fault building the simulator's road for one seed).
+    The mode is per thread; torch's intra-op threads keep the one they started with, so a pool first started in
+    the block flushes for good (its threads run torch's kernels only). DVLO_FLUSH_DENORMALS=0 turns it off.
     """
+    global _flush_depth
     if os.environ.get("DVLO_FLUSH_DENORMALS", "1") == "0":
-        return False
+        yield
+        return
     import torch
 
-    return bool(torch.set_flush_denormal(True))
+    if _flush_depth == 0:
+        torch.set_flush_denormal(True)
+    _flush_depth += 1
+    try:
+        yield
+    finally:
+        _flush_depth -= 1
+        if _flush_depth == 0:
+            torch.set_flush_denormal(False)
 
 
 def matmul_gflops(threads: int, n: int = 1024, repeats: int = 10) -> float:

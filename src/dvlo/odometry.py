@@ -26,6 +26,7 @@ from dvlo.checkpoint import load_checkpoint
 from dvlo.data.calib import Calib, read_calib
 from dvlo.direct_alignment import AlignFrame, AlignmentConfig, DirectAligner
 from dvlo.errors import DvloInputError
+from dvlo.machine import denormals_flushed
 from dvlo.model.config import DVLOConfig
 from dvlo.model.dvlo import DVLO, check_finest_level
 from dvlo.model.inputs import batch_frames
@@ -97,7 +98,7 @@ class Odometry:
         """One frame -> its 4×4 float64 pose in the first frame (identity on the first call)."""
         scan = _check_scan(scan)
         image = _check_image(image)
-        with torch.inference_mode():
+        with torch.inference_mode(), denormals_flushed():  # a trained network's denormals: see dvlo.machine
             batch = batch_frames([scan], None if image is None else [image], self.calib, self.config,
                                  device=self.device)
             feat = self._encode(batch)

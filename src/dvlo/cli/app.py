@@ -40,9 +40,7 @@ def root(
     version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
 ) -> None:
     """DVLO: deep visual-LiDAR odometry (ECCV 2024) in pure PyTorch."""
-    from dvlo.machine import flush_denormals, keep_freed_memory
+    from dvlo.machine import keep_freed_memory
 
-    # Reuse freed tensor memory instead of faulting it in again every frame (DVLO_KEEP_FREED_MEMORY=0: off), and
-    # keep a trained network's denormal floats off the CPU's slow path (DVLO_FLUSH_DENORMALS=0: off).
+    # Reuse freed tensor memory instead of faulting it in again every frame (DVLO_KEEP_FREED_MEMORY=0: off).
     keep_freed_memory()
-    flush_denormals()

@@ -25,6 +25,7 @@ from dvlo.data.kitti import KittiOdometrySequence
 from dvlo.data.pairs import OdometryPairs, PairSample
 from dvlo.errors import DvloInputError
 from dvlo.fileio import write_text_atomic
+from dvlo.machine import denormals_flushed
 from dvlo.model.config import PRESETS, DVLOConfig
 from dvlo.model.inputs import FrameBatch, batch_frames
 from dvlo.train.config import TrainConfig, resolve_config
@@ -180,6 +181,10 @@ class Trainer(EpochLoop):
 
     # ---- one step --------------------------------------------------------------------------------------------
     def train_step(self, batch: PairBatch) -> dict[str, float]:
+        with denormals_flushed():  # a trained network's denormals off the CPU's slow path (dvlo.machine)
+            return self._train_step(batch)
+
+    def _train_step(self, batch: PairBatch) -> dict[str, float]:
         batch = batch.to(self.device)
         match = self.cfg.match.weight > 0
         out = self.ddp(batch.source, batch.target, return_levels=match)
