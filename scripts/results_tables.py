@@ -281,6 +281,7 @@ def flow_table() -> list[str]:
 
 
 TABLES = {  # in the README's order
+    "test": test_table,
     "odometry": odometry_table,
     "real-0009": real_drive_table,
     "demo": demo_table,
