@@ -130,8 +130,8 @@ def odometry_table(folder: str = "heldout-odometry", sequences=HELD_OUT, raw: bo
     for vals in means:
         for m, v, b in zip(METHODS, vals, best_of(vals, 2)):
             mean_cells[m].append(bold_if(fmt(v, 2), b))
-    rows.append([f"mean {sequences[0][0]}-{sequences[-1][0]} (t_rel / r_rel)"] + [" / ".join(mean_cells[m]) for m in METHODS]
-                + [""])
+    mean_label = f"mean {sequences[0][0]}-{sequences[-1][0]} (t_rel / r_rel)"
+    rows.append([mean_label] + [" / ".join(mean_cells[m]) for m in METHODS] + [""])
     if raw:
         rows.append(["real KITTI raw 0013, 5 frames (ATE only)"] + cells("raw0013", (("ate_rmse", 3),))
                     + [ms("raw0013")])
