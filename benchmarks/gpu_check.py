@@ -16,13 +16,14 @@ and the end of its output, and the others still run; the exit code is 1 if any s
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from train_throughput import logged_rates  # benchmarks/, this script's folder, is on sys.path
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -39,11 +40,6 @@ def run(cmd: list[str], log: Path, env: dict | None = None, timeout: float = 600
         rc, out = 124, f"{e.stdout or ''}{e.stderr or ''}\ntimed out after {timeout:.0f} s"
     log.write_text(out if isinstance(out, str) else out.decode(errors="replace"))
     return {"rc": rc, "wall_s": round(time.monotonic() - t0, 1), "tail": str(out)[-1500:]}
-
-
-def pairs_per_s(log_csv: Path) -> list[float]:
-    with log_csv.open(newline="") as f:
-        return [float(r["pairs_per_s"]) for r in csv.DictReader(f) if r.get("pairs_per_s")]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -90,10 +86,7 @@ def main(argv: list[str] | None = None) -> int:
                      "1" if args.smoke else "20", "--workers", "2", "--no-augment", "--out", str(train_dir)],
                     out / "train.txt")
         if step["rc"] == 0:
-            rates = pairs_per_s(train_dir / "log.csv")
-            step["pairs_per_s"] = rates
-            steady = sorted(rates[1:] or rates)
-            step["pairs_per_s_median"] = steady[len(steady) // 2]  # after the first interval (start-up)
+            step["pairs_per_s"], step["pairs_per_s_median"] = logged_rates(train_dir / "log.csv")
     else:
         step["rc"] = sim["rc"]
     result["train"] = step

@@ -47,6 +47,13 @@ MODES: dict[str, tuple[int, int, tuple[str, ...], dict[str, str]]] = {
 }
 
 
+def logged_rates(log_csv: Path) -> tuple[list[float], float]:
+    """A `dvlo train` log's pairs/s intervals and their median after the first (which holds the start-up)."""
+    with open(log_csv, newline="") as f:
+        rates = [float(r["pairs_per_s"]) for r in csv.DictReader(f) if r.get("pairs_per_s")]
+    return rates, statistics.median(rates[1:] or rates)
+
+
 def run_mode(mode: str, args: argparse.Namespace, out: Path) -> dict:
     """One `dvlo train` run of `mode` -> its logged pairs/s intervals and wall times."""
     procs, threads, extra, extra_env = MODES[mode]
@@ -64,11 +71,9 @@ def run_mode(mode: str, args: argparse.Namespace, out: Path) -> dict:
     wall = time.monotonic() - t0
     if done.returncode != 0:
         raise SystemExit(f"{mode} failed ({done.returncode}):\n{done.stderr[-2000:]}")
-    with open(out / "log.csv", newline="") as f:
-        rates = [float(r["pairs_per_s"]) for r in csv.DictReader(f) if r.get("pairs_per_s")]
-    steady = rates[1:] or rates
+    rates, steady = logged_rates(out / "log.csv")
     first_interval_s = args.log_every * args.batch_size * procs / rates[0]
-    return {"pairs_per_s": statistics.median(steady), "intervals": rates, "wall_s": wall,
+    return {"pairs_per_s": steady, "intervals": rates, "wall_s": wall,
             "first_interval_s": first_interval_s}
 
 
