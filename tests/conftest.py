@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import settings
+
+from dvlo.data.calib import Calib
+from dvlo.data.kitti import KittiOdometryWriter, read_image, read_scan
 
 # The machine is shared and busy: per-example deadlines would only measure load, not correctness.
 settings.register_profile("dvlo", deadline=None, max_examples=60)
@@ -95,3 +100,36 @@ def assert_one_line_exit(result: CliResult, code: int, *fragments: str) -> None:
     assert "Traceback" not in result.err
     for f in fragments:
         assert f in lines[0], (f, lines[0])
+
+
+# KITTI sequence 00's P2 and Tr (spec simulator.md).
+P2 = np.array([[718.856, 0, 607.1928, 45.38225], [0, 718.856, 185.2157, -0.1130887], [0, 0, 1, 0.003779761]])
+TR = np.eye(4)
+TR[:3, :] = [
+    [4.276802385584e-04, -9.999672484946e-01, -8.084491683471e-03, -1.198459927713e-02],
+    [-7.210626507497e-03, 8.081198471645e-03, -9.999413164504e-01, -5.403984729748e-02],
+    [9.999738645903e-01, 4.859485810390e-04, -7.206933692422e-03, -2.921968648686e-01],
+]
+CALIB = Calib(P0=P2 * [1, 1, 1, 0], P1=P2 * [1, 1, 1, 0] + [[0, 0, 0, -386.1448], [0, 0, 0, 0], [0, 0, 0, 0]], P2=P2, P3=P2, Tr=TR)
+
+
+@pytest.fixture(scope="session")
+def sequence_template(tmp_path_factory, real_data):
+    """A 5-frame odometry sequence made of the real raw scans and images (poses: 1 m steps forward)."""
+    root = tmp_path_factory.mktemp("template") / "kitti"
+    writer = KittiOdometryWriter(root, "00")
+    raw = RAW_DATE / RAW_DRIVE
+    for i in range(5):
+        scan = read_scan(raw / "velodyne_points" / "data" / f"{i:010d}.bin")
+        image = read_image(raw / "image_02" / "data" / f"{i:010d}.png")
+        writer.write_frame(i, scan, image)
+    poses = np.tile(np.eye(4), (5, 1, 1))
+    poses[:, 2, 3] = np.arange(5.0)
+    writer.write_meta(CALIB, np.arange(5) * 0.1, poses)
+    return root
+
+
+@pytest.fixture
+def sequence_root(sequence_template, tmp_path):
+    """A fresh copy per test, so each may damage it."""
+    return shutil.copytree(sequence_template, tmp_path / "kitti")

@@ -7,6 +7,7 @@ one the caller expects or whose weights do not fit its own config.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -51,10 +52,14 @@ def read_payload(path: str | Path, fmt: str, version: int) -> dict[str, Any]:
     """The raw checkpoint dict of kind `fmt`, validated for format and version; `DvloInputError` otherwise."""
     path = Path(path)
     kind = KINDS[fmt][0] if fmt in KINDS else fmt
+    if path.is_dir():
+        raise DvloInputError(path, "is a folder, not a checkpoint file (e.g. RUN/best.pt)")
     if not path.is_file():
         raise DvloInputError(path, "checkpoint not found")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch's note on a foreign pickle protocol; the refusal below says enough
+            warnings.simplefilter("ignore", UserWarning)
+            payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises many types for a corrupt or foreign file
         raise DvloInputError(path, f"not a readable {kind} checkpoint ({e.__class__.__name__})") from None
     found = payload.get("format") if isinstance(payload, dict) else None

@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -15,6 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dvlo.data.calib import Calib
+from dvlo.data.dropouts import DropoutDetector, dropout_warning, returns
 from dvlo.data.kitti import KittiOdometrySequence
 from dvlo.errors import FrameError
 from dvlo.fileio import write_text_atomic
@@ -36,12 +39,15 @@ class OdometryRun:
     device: str
     threads: int
     host_steal: float | None = None  # share of the machine's CPU time the hypervisor gave to others (Linux guests)
+    dropped_frames: list[int] = field(default_factory=list)  # given the previous motion (dvlo.data.dropouts)
 
     def timing(self) -> dict:
         ms = self.ms_per_frame[1:] if len(self.ms_per_frame) > 1 else self.ms_per_frame  # frame 0 only primes
+        ms = ms[np.isfinite(ms)] if np.isfinite(ms).any() else ms  # dropped frames are not timed
         return {
             "method": self.method,
             "frames": int(len(self.poses_cam0)),
+            "dropped_frames": list(self.dropped_frames),
             "ms_per_frame_median": float(np.median(ms)),
             "ms_per_frame_p90": float(np.percentile(ms, 90)),
             "device": self.device,
@@ -49,6 +55,10 @@ class OdometryRun:
             "machine": machine_description(),
             "host_steal": self.host_steal,
         }
+
+
+def _stderr(message: str) -> None:
+    tqdm.write(message, file=sys.stderr)  # above the progress bar, not through it
 
 
 # What the demo and benchmarks/odometry.py compare, as (output name, method, direct alignment): the paper's
@@ -78,16 +88,31 @@ def make_odometry(method: str, calib: Calib, checkpoint: str | Path | None = Non
 
 
 def run_sequence(seq: KittiOdometrySequence, odometry, method: str, device: str = "cpu",
-                 frames: int | None = None, progress: bool = True) -> OdometryRun:
-    """Stream every frame through `odometry.step`; a bad frame stops the run with its index and file."""
+                 frames: int | None = None, progress: bool = True, strict: bool = False,
+                 warn: Callable[[str], None] = _stderr) -> OdometryRun:
+    """Stream every frame through `odometry.step`; a bad frame stops the run with its index and file.
+
+    A dropped scan (`dvlo.data.dropouts`) is not registered: `warn` is told, naming the frame, and the frame gets
+    the previous frame's motion; the next frame is registered against the last good one. `strict` stops instead.
+    """
     import torch
 
     n = len(seq) if frames is None else min(frames, len(seq))
     lidar_poses = np.empty((n, 4, 4))
-    ms = np.empty(n)
+    ms = np.full(n, np.nan)
     counters = cpu_counters()
-    for i in tqdm(range(n), desc=f"{method} {seq.name}", unit="frame", disable=not progress):
+    detect, motion, dropped = DropoutDetector(), np.eye(4), []  # motion: the last frame's, frame i -> i−1
+    # disable=None: a bar on a terminal only, so a log or a caller's pipe gets the error line alone.
+    for i in tqdm(range(n), desc=f"{method} {seq.name}", unit="frame", disable=None if progress else True):
         scan, image = seq.scan(i), seq.image(i)
+        n_returns = returns(scan)
+        if detect(n_returns):
+            if strict:
+                raise FrameError(seq.scan_paths[i], i, f"a dropped scan ({n_returns} returns; --strict)")
+            warn(dropout_warning(i, seq.scan_paths[i], n_returns))
+            dropped.append(i)
+            lidar_poses[i] = lidar_poses[i - 1] @ motion if i else np.eye(4)
+            continue
         t0 = time.perf_counter()
         try:
             pose = odometry.step(scan, image)
@@ -96,10 +121,12 @@ def run_sequence(seq: KittiOdometrySequence, odometry, method: str, device: str 
         except ValueError as e:  # shape problems inside a step: say which frame
             raise FrameError(seq.scan_paths[i], i, str(e)) from None
         ms[i] = 1000.0 * (time.perf_counter() - t0)
+        if i:
+            motion = np.linalg.inv(lidar_poses[i - 1]) @ pose
         lidar_poses[i] = pose
     # LiDAR poses in LiDAR frame 0 -> cam0 poses in cam0 frame 0: W_cam = Tr · W_lidar · Tr⁻¹ (evaluation.md).
     return OdometryRun(seq.name, method, seq.calib.lidar_to_cam(lidar_poses), ms, device, torch.get_num_threads(),
-                       steal_share(counters, cpu_counters()))
+                       steal_share(counters, cpu_counters()), dropped)
 
 
 def write_run(run: OdometryRun, out_dir: str | Path) -> Path:

@@ -46,6 +46,16 @@ def read_kitti_poses(path: str | Path) -> np.ndarray:
     return poses
 
 
+def check_rotations(poses: np.ndarray, path: str | Path | None, what: str = "pose") -> None:
+    """Refuse a pose whose 3x3 part is not (nearly) a rotation: every metric and every training target inverts or
+    composes the poses, so a singular, mirrored or scaled matrix means a broken file, not a large motion."""
+    bad, det, skew = se3.rotation_defects(np.asarray(poses)[:, :3, :3])
+    if len(bad):
+        i = int(bad[0])
+        raise DvloInputError(path, f"{what} {i + 1}: the 3x3 part is not a rotation (determinant {det[i]:.6g}, "
+                                   f"|RᵀR − I| {skew[i]:.3g})")
+
+
 def format_kitti_poses(poses: np.ndarray) -> str:
     return "".join(" ".join(f"{v:.12e}" for v in T[:3, :].reshape(-1)) + "\n" for T in np.asarray(poses))
 

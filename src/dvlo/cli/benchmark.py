@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from dvlo.cli.app import app
+from dvlo.cli.options import check_device, writable_dir
 from dvlo.errors import DvloInputError
 
 
@@ -32,7 +33,7 @@ def benchmark_cmd(
              "lidar-32, lidar-16. The first is the one tables 1, 5, 6 and runtime use.",
     ),
     frames: int = typer.Option(None, "--frames", min=2, help="Only the first N frames of each sequence."),
-    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    device: str = typer.Option("cpu", "--device", callback=check_device, help="cpu or cuda."),
     threads: int = typer.Option(None, "--threads", min=1, help="torch threads (recorded in the runtime table)."),
     plot_3d: bool = typer.Option(True, "--plot-3d/--no-plot-3d", help="Also draw 3D trajectories (fig. 5-6)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="tqdm progress bars."),
@@ -51,8 +52,6 @@ def benchmark_cmd(
 
     if threads is not None:
         torch.set_num_threads(threads)
-    if out.exists() and not out.is_dir():
-        raise DvloInputError(out, "--out exists and is not a folder")
     if not data.is_dir():
         raise DvloInputError(data, "--data folder not found")
     specs: dict[str, str] = {}
@@ -65,6 +64,7 @@ def benchmark_cmd(
     if not degs:
         raise DvloInputError(None, "--degrade is empty: use e.g. none,lidar-16")
     variants = load_variants(specs)
+    writable_dir(out)
     result = run_benchmark(data, parse_sequences(sequences), variants, degs, frames, device, progress)
     write_outputs(result, out, plot_3d=plot_3d)
     typer.echo((out / "tables.md").read_text())

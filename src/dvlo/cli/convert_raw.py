@@ -8,6 +8,7 @@ from pathlib import Path
 import typer
 
 from dvlo.cli.app import app
+from dvlo.cli.options import writable_dir
 from dvlo.errors import DvloInputError
 
 _SEQUENCE = re.compile(r"^[A-Za-z0-9_-]+$")
@@ -58,10 +59,9 @@ def convert_raw_cmd(
 
     if not _SEQUENCE.match(sequence):
         raise typer.BadParameter(f"{sequence!r}: use letters, digits, '_' or '-' (e.g. 13)", param_hint="--sequence")
-    if out.exists() and not out.is_dir():
-        raise DvloInputError(out, "output exists and is not a folder")
     raw = KittiRawDrive(date_dir, drive)  # checks calibration, OXTS, timestamps and counts before writing
     start, stop = parse_frames(frames, len(raw), raw.dir)
+    writable_dir(out, "OUT")
     poses = raw.poses_for(start, stop)  # [n, 4, 4], relative to frame `start`
     times = raw.times[start:stop] - raw.times[start]
     expected_hw = raw.cam_to_cam.image_size_02  # S_rect_02: the size the P_rect matrices are valid for

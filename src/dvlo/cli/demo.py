@@ -8,13 +8,14 @@ from pathlib import Path
 import typer
 
 from dvlo.cli.app import app
+from dvlo.cli.options import check_device
 
 
 @app.command("demo", epilog="Examples:\n\n  dvlo demo --out out/demo\n\n  dvlo demo --out out/quick --frames 5")
 def demo_cmd(
     out: Path = typer.Option(Path("out/demo"), "--out", help="Output folder (the simulated data is cached here)."),
     checkpoint: Path = typer.Option(None, "--checkpoint", help="DVLO checkpoint; default: the shipped one."),
-    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    device: str = typer.Option("cpu", "--device", callback=check_device, help="cpu or cuda."),
     workers: int = typer.Option(2, "--workers", help="Simulator processes for the first run."),
     frames: int = typer.Option(
         None, "--frames", min=2,

@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 
 from dvlo.cli.app import app
-from dvlo.errors import DvloInputError
+from dvlo.cli.options import writable_dir
 
 
 @app.command(
@@ -50,9 +50,8 @@ def evaluate_cmd(
     from dvlo.viz.trajectory_plots import plot_pairs
     from dvlo.trajectory import write_tum_poses
 
-    if out.exists() and not out.is_dir():
-        raise DvloInputError(out, "--out exists and is not a folder")
     pairs, sources = load_pairs(gt, est)
+    writable_dir(out)
     # Build the folder's files under a temporary name and move them in at the end: nothing half-written.
     with atomic_dir(out) as tmp:
         metrics = evaluate_trajectories(pairs, tmp, sources=sources)

@@ -13,6 +13,7 @@ from pathlib import Path
 import typer
 
 from dvlo.cli.app import app
+from dvlo.cli.options import check_device, split_names, writable_dir
 from dvlo.errors import DvloInputError
 
 flow_app = typer.Typer(no_args_is_help=True, add_completion=False, rich_markup_mode=None)
@@ -61,22 +62,23 @@ def evaluate_cmd(
     out: Path = typer.Option(..., "--out", help="Folder for metrics.json."),
     limit: int = typer.Option(None, "--limit", min=1, help="Evaluate only the first N pairs."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
-    device: str = typer.Option("cpu", "--device", help="cpu or cuda (network only)."),
+    device: str = typer.Option("cpu", "--device", callback=check_device, help="cpu or cuda (network only)."),
 ) -> None:
     """Score a predictor on a split: EPE2D, ACC1px, EPE3D (all and non-occluded), ACC.05, pooled over all pairs.
 
     Points are a fixed draw per cloud (seed 0), so the numbers repeat exactly: 8192 for a baseline, the network's
     own n_points for a checkpoint. Writes OUT/metrics.json.
     """
-    from dvlo.flow.evaluate import BASELINES, check_out_dir, evaluate_flow, open_flow_dataset, write_metrics_json
+    from dvlo.flow.evaluate import BASELINES, evaluate_flow, open_flow_dataset, write_metrics_json
     from dvlo.flow.metrics import format_metrics
 
     if baseline is not None and checkpoint is not None:
         raise DvloInputError(checkpoint, "give either --baseline or --checkpoint, not both")
     if baseline is None and checkpoint is None:
         raise DvloInputError(None, "nothing to evaluate: give --baseline zero or --checkpoint CK")
-    out = check_out_dir(out)
     split = split or ("val" if fmt is FlowFormat.things else "all")
+    split_names(split, "--split")
+    writable_dir(out)
     if checkpoint is not None:
         predictor, net_cfg = _network_predictor(checkpoint, device)
         dataset = open_flow_dataset(data, fmt.value, split, _data_config(fmt, net_cfg.n_points))
@@ -144,7 +146,7 @@ def train_cmd(
     max_minutes: float = typer.Option(None, "--max-minutes", help="Stop (with a checkpoint) after this long."),
     checkpoint_every: int = typer.Option(None, "--checkpoint-every", help="Also save every N steps."),
     no_augment: bool = typer.Option(False, "--no-augment", help="Turn off colour jitter and flips."),
-    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    device: str = typer.Option("cpu", "--device", callback=check_device, help="cpu or cuda."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Train the scene-flow network with the multi-scale loss, AdamW and the warm-up + cosine schedule."""
@@ -206,7 +208,7 @@ def plot_cmd(
     index: int = typer.Option(0, "--index", min=0, help="Which pair of the split."),
     checkpoint: Path = typer.Option(..., "--checkpoint", help="Trained flow network."),
     out: Path = typer.Option(..., "--out", help="PNG to write."),
-    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    device: str = typer.Option("cpu", "--device", callback=check_device, help="cpu or cuda."),
 ) -> None:
     """Draw source, target and predicted points coloured by error, and the 2D flow beside its ground truth."""
     from dvlo.flow.evaluate import open_flow_dataset

@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from dvlo.cli.app import app, note_cropped_images
+from dvlo.cli.options import check_device, writable_dir
 
 
 @app.command(
@@ -27,8 +28,8 @@ def odometry_cmd(
         None, "--checkpoint", help="DVLO checkpoint; default: the one shipped in the repository."
     ),
     method: str = typer.Option("dvlo", "--method", help="dvlo or kiss-icp."),
-    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
-    frames: int = typer.Option(None, "--frames", help="Only the first N frames."),
+    device: str = typer.Option("cpu", "--device", callback=check_device, help="cpu or cuda."),
+    frames: int = typer.Option(None, "--frames", min=2, help="Only the first N frames (at least 2)."),
     finest_level: int = typer.Option(
         0, "--finest-level", min=0, max=3,
         help="DVLO: stop the pose refinement at this level (0: the paper's; 1 skips the l0 refinement: a third of "
@@ -44,6 +45,10 @@ def odometry_cmd(
         help="DVLO: settings of the direct alignment (implies --align), a JSON object of AlignmentConfig fields, "
         "e.g. {\"lidar_grid\": [16, 1800], \"lidar_fov_deg\": [15.0, -15.0]} for a 16-beam scanner; the fields "
         "left out keep their defaults.",
+    ),
+    strict: bool = typer.Option(
+        False, "--strict",
+        help="Stop at a dropped scan (almost no returns) instead of warning and keeping the previous motion for it.",
     ),
     compile_step: bool = typer.Option(
         False, "--compile",
@@ -68,7 +73,11 @@ def odometry_cmd(
 
         alignment = read_config_file(align_config, AlignmentConfig.from_json, "alignment")
         align = True
-    seq = KittiOdometrySequence(data, sequence)  # load: validates the layout before any work
+    seq = KittiOdometrySequence(data, sequence)  # load: validates the layout and the ground truth before any work
+    n = len(seq) if frames is None else min(frames, len(seq))
+    if n < 2:
+        raise DvloInputError(seq.dir / "velodyne", f"{n} frame: odometry needs at least 2")
+    writable_dir(out)
     if method == "dvlo" and checkpoint is None:
         from dvlo.checkpoint import shipped_checkpoint
 
@@ -76,7 +85,7 @@ def odometry_cmd(
     odo = make_odometry(method, seq.calib, checkpoint, device, finest_level, align, alignment, compile_step)
     if method == "dvlo":
         note_cropped_images([seq], odo.config)
-    run = run_sequence(seq, odo, method, device, frames)  # run
+    run = run_sequence(seq, odo, method, device, frames, strict=strict)  # run
     path = write_run(run, out)  # write poses
     timing = run.timing()
     typer.echo(f"wrote {path} ({len(run.poses_cam0)} poses); {timing['ms_per_frame_median']:.1f} ms/frame median "

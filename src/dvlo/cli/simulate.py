@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 import typer
 
 from dvlo.cli.app import app
+from dvlo.cli.options import split_names, writable_dir
 from dvlo.errors import DvloInputError
 
 if TYPE_CHECKING:  # the simulator's imports stay lazy (command start-up)
@@ -62,9 +63,10 @@ def simulate_cmd(
     """Simulate LiDAR + camera sequences in the exact KITTI odometry layout (an HDL-64E unless told another scanner,
     image_2, calib, poses)."""
     from dvlo.sim import SimConfig, simulate
+    from dvlo.sim.pipeline import SimulationInterrupted
 
-    names = [s.strip() for s in sequences.split(",") if s.strip()]
-    if not names or any(not _SEQUENCE.match(s) for s in names):
+    names = split_names(sequences, "--sequences")
+    if any(not _SEQUENCE.match(s) for s in names):
         raise typer.BadParameter(f"{sequences!r} is not a comma-separated list of names like 00,01",
                                  param_hint="--sequences")  # fmt: skip
     if len(set(names)) != len(names):
@@ -73,7 +75,14 @@ def simulate_cmd(
         raise DvloInputError(trajectory, "trajectory file not found")
     cfg = SimConfig.for_preset(preset.value, seed=seed, frames=frames)
     cfg = dataclasses.replace(cfg, lidar=_scanner(cfg.lidar, lidar_beams, lidar_fov, lidar_firings))
-    stats = simulate(out, names, cfg, trajectory, with_flow, workers, preview)
+    writable_dir(out)
+    try:
+        stats = simulate(out, names, cfg, trajectory, with_flow, workers, preview)
+    except SimulationInterrupted as e:
+        done = f"sequences {', '.join(e.complete)} are complete in {out}" if e.complete else "no sequence is complete"
+        typer.echo(f"interrupted: {done}; {', '.join(e.missing)} not written (rerun with --sequences "
+                   f"{','.join(e.missing)})", err=True)
+        raise typer.Exit(130) from None
     for st in stats:
         typer.echo(f"sequence {st.sequence}: {st.frames} frames, {st.points_mean:.0f} points per scan, "
                    f"{st.seconds:.1f} s -> {out / 'sequences' / st.sequence}")  # fmt: skip

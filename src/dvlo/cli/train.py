@@ -7,14 +7,15 @@ from pathlib import Path
 import typer
 
 from dvlo.cli.app import app, note_cropped_images
+from dvlo.cli.options import check_device, positive_finite, split_names, writable_dir
 
 
-def parse_sequences(text: str) -> list[str]:
+def parse_sequences(text: str, option: str = "--train") -> list[str]:
     """'00-06' -> 00..06; '00,02,05' -> those; mixed '00-02,07' works too. Names keep their width."""
     from dvlo.errors import DvloInputError
 
     out: list[str] = []
-    for part in filter(None, (p.strip() for p in text.split(","))):
+    for part in split_names(text, option):
         if "-" in part:
             a, b = part.split("-", 1)
             if not (a.isdigit() and b.isdigit()) or int(a) > int(b):
@@ -23,6 +24,18 @@ def parse_sequences(text: str) -> list[str]:
         else:
             out.append(part)
     return out
+
+
+def _saved_train_config(text: str):
+    """The `train` section of a run folder's config.json (ValueError if it has none)."""
+    import json
+
+    from dvlo.train.config import TrainConfig
+
+    saved = json.loads(text)
+    if not isinstance(saved, dict) or "train" not in saved:
+        raise ValueError("no 'train' section")
+    return TrainConfig.model_validate(saved["train"])
 
 
 @app.command(
@@ -44,21 +57,22 @@ def train_cmd(
     config: str = typer.Option("paper", "--config", help="paper, small, or a JSON file of model config fields."),
     out: Path = typer.Option(..., "--out", help="Run folder (config.json, state.pt, last.pt, best.pt, logs)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
-    epochs: int = typer.Option(301, "--epochs", help="Epochs (paper: 301)."),
-    batch_size: int = typer.Option(8, "--batch-size", help="Pairs per step and process (paper: 8)."),
-    lr: float = typer.Option(1e-3, "--lr", help="Initial learning rate (paper: 1e-3)."),
-    lr_step_epochs: int = typer.Option(13, "--lr-step-epochs", help="Decay x0.7 every this many epochs."),
-    workers: int = typer.Option(2, "--workers", help="DataLoader worker processes."),
-    threads: int = typer.Option(None, "--threads", help="torch threads (default: torch's; 1 is fastest on 2 cores)."),
+    epochs: int = typer.Option(301, "--epochs", min=1, help="Epochs (paper: 301)."),
+    batch_size: int = typer.Option(8, "--batch-size", min=1, help="Pairs per step and process (paper: 8)."),
+    lr: float = typer.Option(1e-3, "--lr", min=0.0, help="Initial learning rate (paper: 1e-3)."),
+    lr_step_epochs: int = typer.Option(13, "--lr-step-epochs", min=1, help="Decay x0.7 every this many epochs."),
+    workers: int = typer.Option(2, "--workers", min=0, help="DataLoader worker processes."),
+    threads: int = typer.Option(None, "--threads", min=1, help="torch threads (default: torch's; 1 is fastest on 2 cores)."),
     seed: int = typer.Option(0, "--seed"),
     compile_step: bool = typer.Option(False, "--compile", help="torch.compile the training step (minutes to "
                                       "compile; 1.03x as fast on a 2-core CPU, see docs/performance-log.md)."),
     init: Path = typer.Option(None, "--init", help="Start from this checkpoint's weights (fresh optimiser and "
                               "schedule); its config must match --config."),
-    max_steps: int = typer.Option(None, "--max-steps", help="Stop (with a checkpoint) after this many steps."),
-    max_minutes: float = typer.Option(None, "--max-minutes", help="Stop (with a checkpoint) after this long."),
-    checkpoint_every: int = typer.Option(None, "--checkpoint-every", help="Also save every N steps."),
-    log_every: int = typer.Option(10, "--log-every", help="Log (CSV, TensorBoard) every N steps."),
+    max_steps: int = typer.Option(None, "--max-steps", min=1, help="Stop (with a checkpoint) after this many steps."),
+    max_minutes: float = typer.Option(None, "--max-minutes", callback=positive_finite,
+                                      help="Stop (with a checkpoint) after this long."),
+    checkpoint_every: int = typer.Option(None, "--checkpoint-every", min=1, help="Also save every N steps."),
+    log_every: int = typer.Option(10, "--log-every", min=1, help="Log (CSV, TensorBoard) every N steps."),
     no_augment: bool = typer.Option(False, "--no-augment", help="Turn off the paper's rigid augmentation."),
     augment_prob: float = typer.Option(1.0, "--augment-prob", min=0.0, max=1.0,
                                        help="Fraction of pairs augmented (paper: 1; images are never augmented)."),
@@ -69,13 +83,12 @@ def train_cmd(
     match_weight: float = typer.Option(0.0, "--match-weight", min=0.0,
                                        help="Weight of the auxiliary feature correspondence loss (not the paper's: "
                                        "0; dvlo.train.match_loss)."),
-    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    device: str = typer.Option("cpu", "--device", callback=check_device, help="cpu or cuda."),
 ) -> None:
     """Train on pairs (i, i-1) with the paper's loss, augmentation and optimiser; checkpoint every epoch."""
-    import json
-
     from dvlo.data.pairs import AugmentConfig, PairingConfig
     from dvlo.errors import DvloInputError
+    from dvlo.fileio import read_config_file
     from dvlo.train.config import MatchLossConfig, OptimConfig, TrainConfig
     from dvlo.train.trainer import Trainer
 
@@ -83,12 +96,12 @@ def train_cmd(
         saved = out / "config.json"
         if not saved.is_file():
             raise DvloInputError(saved, "nothing to resume: no run folder config")
-        cfg = TrainConfig.model_validate(json.loads(saved.read_text())["train"])
+        cfg = read_config_file(saved, _saved_train_config, "run folder")
     else:
         if data is None:
             raise DvloInputError(None, "--data is required (the KITTI odometry root to train on)")
         cfg = TrainConfig(
-            data=str(data), train=parse_sequences(train), val=parse_sequences(val), model=config, epochs=epochs,
+            data=str(data), train=parse_sequences(train), val=parse_sequences(val, "--val"), model=config, epochs=epochs,
             batch_size=batch_size, workers=workers, threads=threads, seed=seed, compile=compile_step,
             init=None if init is None else str(init), max_steps=max_steps, max_minutes=max_minutes,
             checkpoint_every_steps=checkpoint_every, log_every_steps=log_every,
@@ -100,6 +113,7 @@ def train_cmd(
         cfg = cfg.model_copy(update={"max_steps": max_steps, "max_minutes": max_minutes,
                                      "threads": threads if threads is not None else cfg.threads,
                                      "data": str(data) if data is not None else cfg.data})
+    writable_dir(out)
     trainer = Trainer(cfg, out, resume=resume, device=device)
     if trainer.dist.is_main:
         note_cropped_images(trainer.train_data.sequences + trainer.val_seqs, trainer.model_cfg)

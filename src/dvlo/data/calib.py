@@ -82,7 +82,31 @@ def read_calib(path: str | Path) -> Calib:
         raise DvloInputError(path, f"calibration is missing {', '.join(missing)}")
     Tr = np.eye(4)
     Tr[:3, :] = values["Tr"]
-    return Calib(values["P0"], values["P1"], values["P2"], values["P3"], Tr)
+    calib = Calib(values["P0"], values["P1"], values["P2"], values["P3"], Tr)
+    problem = calib_problem(calib)
+    if problem is not None:
+        raise DvloInputError(path, problem)
+    return calib
+
+
+def calib_problem(calib: Calib) -> str | None:
+    """What makes a calibration impossible, or None. Only what dvlo reads is checked: P2 projects the points into
+    image_2 (its focal lengths cannot be 0), and Tr moves them into the camera and converts every pose, so its 3x3
+    part must be a rotation."""
+    fx, fy = calib.P2[0, 0], calib.P2[1, 1]
+    if fx == 0 or fy == 0 or calib.P2[2, 2] == 0:
+        return f"P2 cannot project (fx {fx:g}, fy {fy:g}, P2[2,2] {calib.P2[2, 2]:g}; all must be non-zero)"
+    return rotation_problem("Tr", calib.Tr[:3, :3])
+
+
+def rotation_problem(name: str, R: np.ndarray) -> str | None:
+    """"NAME's 3x3 part is not a rotation (...)" for a matrix that is not one, else None."""
+    from dvlo.geometry.numpy_se3 import rotation_defects
+
+    bad, det, skew = rotation_defects(R)
+    if not len(bad):
+        return None
+    return f"{name}'s 3x3 part is not a rotation (determinant {det[0]:.6g}, |RᵀR − I| {skew[0]:.3g})"
 
 
 def format_calib(calib: Calib) -> str:

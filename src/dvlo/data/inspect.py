@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from dvlo.data.dropouts import dropped_frames, returns
 from dvlo.data.kitti import KittiOdometrySequence
 from dvlo.geometry import CylindricalGrid, cylindrical_index, fusion_mask, project_to_image
 
@@ -29,17 +30,24 @@ class SequenceSummary:
     calib_fx: float
     calib_baseline_m: float
     tr_translation: np.ndarray
+    dropped: list[int]  # frames whose scans have (almost) no returns (dvlo.data.dropouts), among those read
 
     def format(self) -> str:
         sizes = ", ".join(f"{h}x{w}" for h, w in self.image_sizes)
         length = "no ground truth" if self.path_length_m is None else f"{self.path_length_m:.1f} m"
         t = self.tr_translation
         grid = f"{self.grid_hw[0]}x{self.grid_hw[1]}"
+        dropped = "none" if not self.dropped else (
+            f"{len(self.dropped)}: frame{'s' if len(self.dropped) > 1 else ''} "
+            + ", ".join(map(str, self.dropped[:10])) + (", ..." if len(self.dropped) > 10 else "")
+            + " (odometry keeps the previous motion for them; --strict stops)")
+        status = "OK" if not self.dropped else f"OK, {len(self.dropped)} dropped scan(s)"
         return "\n".join(
             [
-                f"sequence {self.name} at {self.root}: OK",
+                f"sequence {self.name} at {self.root}: {status}",
                 f"  frames           {self.frames} ({self.duration_s:.1f} s)",
                 f"  points per scan  min {self.points_min}, median {self.points_median:.0f}, max {self.points_max}",
+                f"  dropped scans    {dropped}",
                 f"  image size (HxW) {sizes}",
                 f"  path length      {length}",
                 f"  range-image fill {100 * self.grid_fill:.1f} % of {grid} pixels (frame 0)",
@@ -61,9 +69,9 @@ def inspect_sequence(root: str | Path, name: str, read_all: bool = True,
     seq = KittiOdometrySequence(root, name)
     n = len(seq)
     indices = range(n) if read_all else sorted({0, n // 2, n - 1})
-    counts, sizes = [], set()
+    counts, sizes = [], set()  # counts: returns (points off the origin) of each frame read
     for i in tqdm(indices, desc=f"inspect {name}", unit="frame", disable=len(indices) < 50):
-        counts.append(len(seq.scan(i)))
+        counts.append(returns(seq.scan(i)))
         sizes.add(seq.image(i).shape[:2])
     scan0 = torch.from_numpy(seq.scan(0)[:, :3]).double()[None]
     valid = scan0.norm(dim=-1) > 0
@@ -90,4 +98,5 @@ def inspect_sequence(root: str | Path, name: str, read_all: bool = True,
         calib_fx=float(seq.calib.P2[0, 0]),
         calib_baseline_m=float(-P1[0, 3] / P1[0, 0]) + 0.0 if P1[0, 0] else 0.0,  # + 0.0: one camera prints 0, not -0
         tr_translation=seq.calib.Tr[:3, 3],
+        dropped=[indices[k] for k in dropped_frames(counts)],
     )

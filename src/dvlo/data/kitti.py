@@ -22,7 +22,7 @@ from PIL import Image, UnidentifiedImageError
 from dvlo.data.calib import Calib, read_calib, write_calib
 from dvlo.errors import DvloInputError, FrameError
 from dvlo.fileio import write_bytes_atomic, write_text_atomic
-from dvlo.trajectory import read_kitti_poses, write_kitti_poses
+from dvlo.trajectory import check_rotations, read_kitti_poses, write_kitti_poses
 
 
 @dataclass
@@ -48,10 +48,37 @@ def read_scan(path: str | Path) -> np.ndarray:
     if len(raw) % 16:
         raise DvloInputError(path, f"size {len(raw)} bytes is not a multiple of 16 (float32 x, y, z, reflectance)")
     scan = np.frombuffer(raw, dtype=np.float32).reshape(-1, 4)
-    if not np.isfinite(scan).all():
-        bad = int(np.argwhere(~np.isfinite(scan).all(axis=1))[0, 0])
-        raise DvloInputError(path, f"point {bad} holds NaN or inf")
+    finite = np.isfinite(scan).all()
+    if not finite or _plausible_share(scan) < PLAUSIBLE_SHARE:
+        if _looks_float64(raw):
+            raise DvloInputError(path, f"holds float64 values ({len(raw) // 32} points read as float64 look right, "
+                                       "as float32 they do not): write float32 x, y, z, reflectance")
+        if not finite:
+            bad = int(np.argwhere(~np.isfinite(scan).all(axis=1))[0, 0])
+            raise DvloInputError(path, f"point {bad} holds NaN or inf")
+        raise DvloInputError(path, "not a float32 x, y, z, reflectance scan: over 1 % of its points lie beyond "
+                                   "1e5 m or are denormal")
     return scan.copy()  # frombuffer views read-only bytes
+
+
+# A coordinate of a real scan is 0 (no return) or between 1e-10 and 1e5 m. Bytes of another type read as float32
+# are not: float64's low words are random bits or, for float32 values cast to float64, near-zero denormals and
+# 2^±65, so under half of such "points" pass, where every point of a real scan does.
+PLAUSIBLE_SHARE = 0.99
+
+
+def _plausible_share(points: np.ndarray) -> float:
+    """Share of points `[N, ≥3]` whose x, y, z are each 0 or of a magnitude a scanner can measure."""
+    mag = np.abs(points[:, :3].astype(np.float64))  # [N, 3]
+    ok = (mag == 0) | ((mag > 1e-10) & (mag < 1e5))
+    return float(ok.all(axis=1).mean())
+
+
+def _looks_float64(raw: bytes) -> bool:
+    if len(raw) % 32:
+        return False
+    as64 = np.frombuffer(raw, dtype=np.float64).reshape(-1, 4)
+    return bool(np.isfinite(as64).all()) and _plausible_share(as64) >= PLAUSIBLE_SHARE
 
 
 def write_scan(path: str | Path, scan: np.ndarray) -> None:
@@ -89,7 +116,16 @@ def read_times(path: str | Path) -> np.ndarray:
         raise DvloInputError(path, "cannot read timestamps") from None
     except ValueError:
         raise DvloInputError(path, "a timestamp is not a number") from None
-    return np.asarray(values, dtype=np.float64)
+    times = np.asarray(values, dtype=np.float64)
+    if not np.isfinite(times).all():
+        raise DvloInputError(path, f"timestamp {int(np.flatnonzero(~np.isfinite(times))[0])} is NaN or inf")
+    # Frames come one after the other: a time that repeats or goes back means a mixed-up or corrupt file.
+    back = np.flatnonzero(np.diff(times) <= 0)
+    if len(back):
+        i = int(back[0]) + 1
+        raise DvloInputError(path, f"timestamp {i} ({times[i]:g} s) does not follow timestamp {i - 1} "
+                                   f"({times[i - 1]:g} s): times must increase")
+    return times
 
 
 def write_times(path: str | Path, times: np.ndarray) -> None:
@@ -104,6 +140,8 @@ class KittiOdometrySequence:
         self.root = Path(root)
         self.name = sequence
         self.dir = self.root / "sequences" / sequence
+        if not sequence.strip() or Path(sequence).name != sequence:
+            raise DvloInputError(self.root / "sequences", f"{sequence!r} is not a sequence name (e.g. 00)")
         if not self.dir.is_dir():
             raise DvloInputError(self.dir, "sequence folder not found")
         self.scan_paths = sorted((self.dir / "velodyne").glob("*.bin"))
@@ -115,19 +153,27 @@ class KittiOdometrySequence:
         self.times = read_times(times_path) if times_path.exists() else np.arange(len(self.scan_paths)) * 0.1
         self.poses_path = self.root / "poses" / f"{sequence}.txt"
         self.poses = read_kitti_poses(self.poses_path) if self.poses_path.exists() else None
-        self._check_counts()
+        if self.poses is not None:
+            check_rotations(self.poses, self.poses_path)
+        self._check_frames()
 
-    def _check_counts(self) -> None:
+    def _check_frames(self) -> None:
+        """Every scan has its image, by name, and times.txt and the poses one line per frame."""
+        scans = {p.stem: p for p in self.scan_paths}
+        images = {p.stem: p for p in self.image_paths}
+        for stem in sorted(scans.keys() ^ images.keys()):  # the first frame missing on either side
+            if stem in scans:
+                raise DvloInputError(self.dir / "image_2" / f"{stem}.png", f"frame {stem}'s image is missing "
+                                     f"(velodyne has {scans[stem].name})")
+            raise DvloInputError(self.dir / "velodyne" / f"{stem}.bin", f"frame {stem}'s scan is missing "
+                                 f"(image_2 has {images[stem].name})")
         n = len(self.scan_paths)
-        counts = {self.dir / "image_2": len(self.image_paths), self.dir / "times.txt": len(self.times)}
+        counts = {self.dir / "times.txt": len(self.times)}
         if self.poses is not None:
             counts[self.poses_path] = len(self.poses)
         for path, count in counts.items():
             if count != n:
                 raise DvloInputError(path, f"has {count} frames but velodyne/ has {n} scans")
-        for scan, image in zip(self.scan_paths, self.image_paths):
-            if scan.stem != image.stem:
-                raise DvloInputError(image, f"frame names disagree: velodyne has {scan.name}")
 
     def __len__(self) -> int:
         return len(self.scan_paths)

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dvlo.data.calib import Calib
+from dvlo.data.calib import Calib, rotation_problem
 from dvlo.data.kitti import Frame, frame_call, read_image, read_scan
 from dvlo.errors import DvloInputError
 from dvlo.fileio import read_lines
@@ -113,6 +113,9 @@ def read_rigid(path: str | Path) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = _numbers(path, values, "R", 9).reshape(3, 3)
     T[:3, 3] = _numbers(path, values, "T", 3)
+    problem = rotation_problem("R", T[:3, :3])
+    if problem is not None:
+        raise DvloInputError(path, problem)
     return T
 
 

@@ -41,7 +41,8 @@ def open_flow_dataset(root: str | Path, fmt: DataFormat, split: str, config=None
     """The dataset to evaluate, with the fixed validation sampling.
 
     - things: `split` is the folder under ROOT (train or val).
-    - sim: `split` is "all" (every sequence with extras) or a comma-separated list of sequences ("00,03").
+    - sim: `split` is "all" (every sequence with extras) or a comma-separated list of sequences ("00,03"; the CLI
+      refuses empty names).
     """
     if fmt == "things":
         from dvlo.flow.things import FlyingThings3DSubset, ThingsConfig
@@ -50,7 +51,7 @@ def open_flow_dataset(root: str | Path, fmt: DataFormat, split: str, config=None
     if fmt == "sim":
         from dvlo.flow.sim import SimFlowConfig, SimFlowDataset
 
-        sequences = None if split == "all" else [s.strip() for s in split.split(",") if s.strip()]
+        sequences = None if split == "all" else split.split(",")
         return SimFlowDataset(root, sequences, config or SimFlowConfig(), mode="val")
     raise ValueError(f"unknown flow data format {fmt!r}")
 
@@ -76,11 +77,3 @@ def write_metrics_json(path: str | Path, result: dict) -> None:
         raise ValueError(f"result lacks {missing}")
     clean = {k: (None if isinstance(result[k], float) and not math.isfinite(result[k]) else result[k]) for k in keys}
     write_text_atomic(path, json.dumps(clean, indent=2) + "\n")
-
-
-def check_out_dir(out: str | Path) -> Path:
-    """Refuse an --out that exists but is not a folder, before any long work."""
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise DvloInputError(out, "--out exists and is not a folder")
-    return out

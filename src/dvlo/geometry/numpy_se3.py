@@ -35,6 +35,16 @@ transform_points = _np(_t.transform_points)
 rotation_angle = _np(_t.rotation_angle)
 
 
+def rotation_defects(R: np.ndarray, tol: float = 1e-2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Which of the matrices `R` `[n, 3, 3]` are not (nearly) rotations: (indices, determinants, ‖RᵀR − I‖max).
+    The default tolerance passes matrices printed to 6-7 digits, as KITTI's (off a rotation by ~1e-6), and refuses
+    singular, mirrored, scaled or sheared ones."""
+    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    det = np.linalg.det(R)  # [n]
+    skew = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))  # [n]
+    return np.flatnonzero(~((np.abs(det - 1.0) < tol) & (skew < tol))), det, skew
+
+
 def rot_x(a: float) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from dvlo.errors import DvloInputError
+from dvlo.trajectory import check_rotations
 
 # Spec step 2: first frames every 10 frames, segment lengths 100..800 m.
 STEP_SIZE = 10
@@ -38,12 +39,7 @@ def check_pair(
     for name, a, path in (("ground truth", gt, gt_path), ("estimate", est, est_path)):
         if a.ndim != 3 or a.shape[1:] != (4, 4):
             raise DvloInputError(path, f"{name} poses must be [n, 4, 4], got {list(a.shape)}")
-        det = np.linalg.det(a[:, :3, :3])  # [n]
-        bad = np.flatnonzero(~(np.abs(det - 1.0) < 1e-2))
-        if len(bad):
-            raise DvloInputError(
-                path, f"{name} pose {bad[0] + 1}: the 3x3 part is not a rotation (determinant {det[bad[0]]:.6g})"
-            )
+        check_rotations(a, path, f"{name} pose")
     if len(gt) != len(est):
         raise DvloInputError(
             est_path, f"estimate has {len(est)} poses but the ground truth has {len(gt)}: they must be the same length"

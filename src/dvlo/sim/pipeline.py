@@ -142,6 +142,15 @@ def simulate_sequence(
     return SequenceStats(sequence, n, float(counts.mean()), time.perf_counter() - t0), world
 
 
+class SimulationInterrupted(KeyboardInterrupt):
+    """Ctrl-C during `simulate`: the sequences written whole (`complete`) and those not written (`missing`; the one
+    being rendered left nothing, `dvlo.fileio.atomic_dir`)."""
+
+    def __init__(self, complete: list[str], missing: list[str]):
+        super().__init__(f"complete: {complete}, missing: {missing}")
+        self.complete, self.missing = complete, missing
+
+
 def simulate(
     root: str | Path,
     sequences: list[str],
@@ -155,7 +164,10 @@ def simulate(
     """Simulate several sequences (each its own world); optionally draw the first one's contact sheet."""
     stats = []
     for k, seq in enumerate(sequences):
-        st, world = simulate_sequence(root, seq, cfg, trajectory, with_flow, workers, progress)
+        try:
+            st, world = simulate_sequence(root, seq, cfg, trajectory, with_flow, workers, progress)
+        except KeyboardInterrupt:
+            raise SimulationInterrupted([s.sequence for s in stats], list(sequences[k:])) from None
         stats.append(st)
         if preview is not None and k == 0:
             from dvlo.sim.preview import contact_sheet
