@@ -253,6 +253,15 @@ def test_a_rerun_removes_what_a_sigkilled_simulate_left(tmp_path, run_cli, monke
     assert not any(p.exists() for p in left)
 
 
+def test_a_rerun_of_odometry_removes_a_killed_runs_plot_temporary(sequence_root, run_cli, tmp_path):
+    out = tmp_path / "odo"
+    out.mkdir()
+    stale = out / f".00.{_dead_pid()}.q1w2e3r4.tmp.png"  # what a SIGKILL while the plot was written leaves
+    stale.write_bytes(b"partial")
+    assert _odometry(run_cli, sequence_root, out).code == 0
+    assert not stale.exists() and (out / "00.txt").exists()
+
+
 def test_sigint_in_simulate_says_which_sequences_are_complete(tmp_path, run_cli, monkeypatch):
     import dvlo.sim.pipeline as pipeline
 
