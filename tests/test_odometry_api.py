@@ -171,3 +171,20 @@ def test_compiled_step_gives_the_eager_poses(frames, small_ckpt):
     for scan, image in fr:
         np.testing.assert_allclose(traced.step(scan, image), eager.step(scan, image), atol=1e-5)
     assert traced._encode is not traced.model.encode  # the compiled stages ran, not the model's own methods
+
+
+def test_a_dropped_scan_gets_the_previous_motion_and_the_next_frame_the_last_good_one(frames, small_ckpt):
+    from dvlo import Odometry
+
+    calib, ((s0, im0), (s1, im1), (s2, im2)) = frames
+    ref = Odometry.from_checkpoint(small_ckpt, calib=calib)
+    ref.step(s1, im1)
+    T21 = ref.step(s2, im2)  # frame 2 in frame 1, registered directly
+
+    odo = Odometry.from_checkpoint(small_ckpt, calib=calib)
+    odo.step(s0, im0)
+    W1 = odo.step(s1, im1)
+    dropped = odo.step(np.zeros((500, 4), np.float32), im1)  # a driver's empty scan
+    np.testing.assert_allclose(dropped, W1 @ W1, atol=1e-12)  # frame 1's motion once more, not a jump
+    np.testing.assert_allclose(odo.step(s2, im2), W1 @ T21, atol=1e-9)  # against frame 1, the last good one
+    assert odo.dropped_frames == [2]

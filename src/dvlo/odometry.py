@@ -24,6 +24,7 @@ import torch
 
 from dvlo.checkpoint import load_checkpoint
 from dvlo.data.calib import Calib, read_calib
+from dvlo.data.dropouts import DropoutDetector, returns
 from dvlo.direct_alignment import AlignFrame, AlignmentConfig, DirectAligner
 from dvlo.errors import DvloInputError
 from dvlo.machine import denormals_flushed
@@ -58,6 +59,9 @@ class Odometry:
         self._prev_align: AlignFrame | None = None
         self._last_motion: np.ndarray | None = None  # the last step's T (frame i−1 -> i−2), the alignment's prior
         self._poses: list[np.ndarray] = []
+        self._prev_pose = np.eye(4)  # the pose of the frame `_prev` encodes (a dropped frame is not one)
+        self._dropouts = DropoutDetector()
+        self.dropped_frames: list[int] = []  # frames given the previous motion
         # torch.compile of the two stages (True: inductor; a string names another torch.compile backend), off by
         # default: on the 2-core CPU it was no faster than eager (docs/performance-log.md). dynamic=True: the scan
         # size and the valid-centre counts change every frame, which with static shapes recompiles every frame.
@@ -93,11 +97,20 @@ class Odometry:
     def reset(self) -> None:
         """Start a new trajectory: the next step returns the identity again."""
         self._prev, self._prev_align, self._last_motion, self._poses = None, None, None, []
+        self._prev_pose, self._dropouts, self.dropped_frames = np.eye(4), DropoutDetector(), []
 
     def step(self, scan: np.ndarray, image: np.ndarray | None = None) -> np.ndarray:
-        """One frame -> its 4×4 float64 pose in the first frame (identity on the first call)."""
+        """One frame -> its 4×4 float64 pose in the first frame (identity on the first call).
+
+        A dropped scan (almost no returns, `dvlo.data.dropouts`) is not registered: it gets the previous motion, its
+        index goes to `dropped_frames`, and the next frame is registered against the last good one."""
         scan = _check_scan(scan)
         image = _check_image(image)
+        if self._dropouts(returns(scan)):
+            self.dropped_frames.append(len(self._poses))
+            motion = np.eye(4) if self._last_motion is None else self._last_motion
+            self._poses.append(self._poses[-1] @ motion if self._poses else np.eye(4))
+            return self._poses[-1].copy()
         with torch.inference_mode(), denormals_flushed():  # a trained network's denormals: see dvlo.machine
             batch = batch_frames([scan], None if image is None else [image], self.calib, self.config,
                                  device=self.device)
@@ -110,8 +123,8 @@ class Odometry:
             prior = self._last_motion if self.aligner.config.constant_velocity_start else None
             T = self.aligner.refine(T, align, self._prev_align, prior)
         self._last_motion = T
-        pose = np.eye(4) if T is None else self._poses[-1] @ T
-        self._prev, self._prev_align = feat, align
+        pose = np.eye(4) if T is None else self._prev_pose @ T
+        self._prev, self._prev_align, self._prev_pose = feat, align, pose
         self._poses.append(pose)
         return pose.copy()
 
