@@ -38,7 +38,7 @@ def mentions(text: str, word: str) -> bool:
 def test_the_walk_finds_every_command():
     # Written out so that a command that stops registering (or a group that the walk misses) fails here.
     assert {" ".join(p) for p in COMMANDS} == {
-        "inspect", "benchmark", "simulate", "evaluate", "convert-raw", "odometry", "train", "demo",
+        "inspect", "benchmark", "simulate", "evaluate", "convert-raw", "convert-bag", "odometry", "train", "demo",
         "viz clusters", "viz training", "flow evaluate", "flow train", "flow plot",
     }
 

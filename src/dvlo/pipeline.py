@@ -16,6 +16,7 @@ from tqdm import tqdm
 
 from dvlo.data.calib import Calib
 from dvlo.data.kitti import KittiOdometrySequence
+from dvlo.deskew import ConstantVelocity, azimuth_times, field_times
 from dvlo.errors import FrameError
 from dvlo.fileio import write_text_atomic
 from dvlo.machine import cpu_counters, machine_description, steal_share
@@ -78,16 +79,21 @@ def make_odometry(method: str, calib: Calib, checkpoint: str | Path | None = Non
 
 
 def run_sequence(seq: KittiOdometrySequence, odometry, method: str, device: str = "cpu",
-                 frames: int | None = None, progress: bool = True) -> OdometryRun:
-    """Stream every frame through `odometry.step`; a bad frame stops the run with its index and file."""
+                 frames: int | None = None, progress: bool = True, deskew: bool = False) -> OdometryRun:
+    """Stream every frame through `odometry.step`; a bad frame stops the run with its index and file. `deskew`
+    moves each scan's points to the middle of its sweep first (`dvlo.deskew`), with the velocity of the last two
+    poses, for either method alike."""
     import torch
 
     n = len(seq) if frames is None else min(frames, len(seq))
     lidar_poses = np.empty((n, 4, 4))
     ms = np.empty(n)
     counters = cpu_counters()
+    motion = ConstantVelocity() if deskew else None
     for i in tqdm(range(n), desc=f"{method} {seq.name}", unit="frame", disable=not progress):
         scan, image = seq.scan(i), seq.image(i)
+        if motion is not None:
+            scan = motion(scan, sweep_times(seq, i, scan))
         t0 = time.perf_counter()
         try:
             pose = odometry.step(scan, image)
@@ -97,9 +103,22 @@ def run_sequence(seq: KittiOdometrySequence, odometry, method: str, device: str 
             raise FrameError(seq.scan_paths[i], i, str(e)) from None
         ms[i] = 1000.0 * (time.perf_counter() - t0)
         lidar_poses[i] = pose
+        if motion is not None:
+            motion.update(pose, float(seq.times[i]))
     # LiDAR poses in LiDAR frame 0 -> cam0 poses in cam0 frame 0: W_cam = Tr · W_lidar · Tr⁻¹ (evaluation.md).
     return OdometryRun(seq.name, method, seq.calib.lidar_to_cam(lidar_poses), ms, device, torch.get_num_threads(),
                        steal_share(counters, cpu_counters()))
+
+
+def sweep_times(seq, i: int, scan: np.ndarray) -> np.ndarray:
+    """[N] s of each point of scan i relative to the middle of its sweep: from the cloud's time field where the
+    sequence has one (a bag's `point_times`), else from the azimuth, with the sweep lasting the median frame
+    interval (a spinning scanner sweeps once a frame; KITTI: 0.1 s)."""
+    field = getattr(seq, "point_times", lambda _: None)(i)
+    if field is not None:
+        return field_times(field)
+    period = float(np.median(np.diff(seq.times))) if len(seq.times) > 1 else 0.1
+    return azimuth_times(scan[:, :3], period)
 
 
 def write_run(run: OdometryRun, out_dir: str | Path) -> Path:

@@ -22,6 +22,7 @@ from dvlo.cli import simulate as _simulate  # noqa: E402,F401
 from dvlo.cli import flow as _flow  # noqa: E402,F401
 from dvlo.cli import evaluate as _evaluate  # noqa: E402,F401
 from dvlo.cli import convert_raw as _convert_raw  # noqa: E402,F401
+from dvlo.cli import convert_bag as _convert_bag  # noqa: E402,F401
 from dvlo.cli import odometry as _odometry  # noqa: E402,F401
 from dvlo.cli import train as _train  # noqa: E402,F401
 from dvlo.cli import demo as _demo  # noqa: E402,F401

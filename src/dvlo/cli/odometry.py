@@ -7,6 +7,8 @@ from pathlib import Path
 import typer
 
 from dvlo.cli.app import app, note_cropped_images
+from dvlo.cli.bag_options import open_data, with_bag_options
+from dvlo.data.bag import BagOptions
 
 
 @app.command(
@@ -16,12 +18,16 @@ from dvlo.cli.app import app, note_cropped_images
         "  dvlo odometry --data data/sim --sequence 09 --out out/odo\n\n"
         "  dvlo odometry --data data/sim --sequence 09 --out out/kiss --method kiss-icp\n\n"
         "  dvlo odometry --data mine --sequence 00 --out out/mine --checkpoint runs/mine/best.pt "
-        "--align-config vlp16-align.json"
+        "--align-config vlp16-align.json\n\n"
+        "  dvlo odometry --data drive.bag --out out/drive --lidar-topic /velodyne_points "
+        "--image-topic /camera/color/image_raw --deskew"
     ),
 )
+@with_bag_options
 def odometry_cmd(
-    data: Path = typer.Option(..., "--data", help="KITTI odometry root."),
-    sequence: str = typer.Option(..., "--sequence", help="Sequence name, e.g. 09."),
+    data: Path = typer.Option(..., "--data", help="KITTI odometry root, or a ROS 1/2 bag or .mcap file."),
+    sequence: str = typer.Option(None, "--sequence", help="Sequence name, e.g. 09 (with a bag: only names the "
+                                 "output, default 00)."),
     out: Path = typer.Option(..., "--out", help="Output folder: XX.txt (KITTI, cam0), timing.json, metrics."),
     checkpoint: Path = typer.Option(
         None, "--checkpoint", help="DVLO checkpoint; default: the one shipped in the repository."
@@ -50,9 +56,15 @@ def odometry_cmd(
         help="DVLO: run the network through torch.compile (minutes to compile; on a 2-core CPU no faster than "
         "eager, docs/performance-log.md).",
     ),
+    deskew: bool = typer.Option(
+        False, "--deskew",
+        help="Move each scan's points to the middle of its sweep under constant velocity before either method "
+        "(dvlo.deskew); per-point times from the cloud's time field or the azimuth. For raw, not motion-compensated "
+        "scans (KITTI raw, bags), never KITTI odometry's.",
+    ),
+    bag: BagOptions = None,
 ) -> None:
     """Stream a sequence through the odometry, write DIR/XX.txt and DIR/timing.json, evaluate against GT."""
-    from dvlo.data.kitti import KittiOdometrySequence
     from dvlo.errors import DvloInputError
     from dvlo.machine import format_steal
     from dvlo.metrics.report import evaluate_trajectories, format_table
@@ -68,7 +80,8 @@ def odometry_cmd(
 
         alignment = read_config_file(align_config, AlignmentConfig.from_json, "alignment")
         align = True
-    seq = KittiOdometrySequence(data, sequence)  # load: validates the layout before any work
+    seq = open_data(data, sequence, bag)  # load: validates the layout (a bag: topics, calibration) before any work
+    sequence = seq.name
     if method == "dvlo" and checkpoint is None:
         from dvlo.checkpoint import shipped_checkpoint
 
@@ -76,7 +89,7 @@ def odometry_cmd(
     odo = make_odometry(method, seq.calib, checkpoint, device, finest_level, align, alignment, compile_step)
     if method == "dvlo":
         note_cropped_images([seq], odo.config)
-    run = run_sequence(seq, odo, method, device, frames)  # run
+    run = run_sequence(seq, odo, method, device, frames, deskew=deskew)  # run
     path = write_run(run, out)  # write poses
     timing = run.timing()
     typer.echo(f"wrote {path} ({len(run.poses_cam0)} poses); {timing['ms_per_frame_median']:.1f} ms/frame median "

@@ -50,15 +50,17 @@ class SequenceSummary:
         )
 
 
-def inspect_sequence(root: str | Path, name: str, read_all: bool = True,
-                     grid: CylindricalGrid | None = None) -> SequenceSummary:
+def inspect_sequence(root: str | Path, name: str | None, read_all: bool = True,
+                     grid: CylindricalGrid | None = None, seq=None) -> SequenceSummary:
     """Open the sequence (which checks layout, calibration and counts), then read its frames to check each one.
-    The range-image fill is on `grid` (None: the HDL-64E's 64×1800)."""
+    The range-image fill is on `grid` (None: the HDL-64E's 64×1800). `seq`: the sequence already opened (a bag,
+    `dvlo.data.bag.open_sequence`) instead of the KITTI root's."""
     import torch
 
     grid = grid if grid is not None else CylindricalGrid()
 
-    seq = KittiOdometrySequence(root, name)
+    seq = seq if seq is not None else KittiOdometrySequence(root, name)
+    name = seq.name
     n = len(seq)
     indices = range(n) if read_all else sorted({0, n // 2, n - 1})
     counts, sizes = [], set()
