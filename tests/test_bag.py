@@ -310,3 +310,22 @@ def test_a_bad_frame_leaves_nothing_written(raw, tmp_path, run_cli):
 def test_not_a_bag(tmp_path, run_cli):
     (tmp_path / "x.bag").write_bytes(b"not a bag at all")
     _convert_fails(run_cli, tmp_path, tmp_path / "x.bag", "unreadable bag")
+
+
+def test_train_on_a_folder_of_bags(raw, tmp_path, run_cli, one_thread):
+    folder = tmp_path / "recordings"
+    folder.mkdir()
+    poses = raw.poses_for(0, N)
+    write_frames_bag(folder / "drive-1", "ros1", raw, N, BagSpec(poses=poses))
+    write_frames_bag(folder / "drive-2", "mcap", raw, N, BagSpec(poses=poses))
+    args = ("train", "--data", folder, "--train", "drive-1.bag", "--val", "drive-2", "--config", "small",
+            "--batch-size", "2", "--workers", "0", "--epochs", "1", "--max-steps", "1")
+    assert_clean_error(run_cli(*args, "--out", tmp_path / "no-gt"), "training needs ground-truth poses",
+                       "--pose-topic")
+    r = run_cli(*args, "--out", tmp_path / "run", "--pose-topic", "/ground_truth")
+    assert r.code == 0, r.err
+    assert (tmp_path / "run" / "last.pt").is_file()
+    saved = (tmp_path / "run" / "config.json").read_text()
+    assert '"pose_topic": "/ground_truth"' in saved  # a resumed run reads its bags the same way
+    assert_clean_error(run_cli("train", "--data", folder / "drive-1.bag", "--train", "00", "--val", "01",
+                               "--out", tmp_path / "one"), "a bag is one sequence")

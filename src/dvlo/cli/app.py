@@ -24,7 +24,8 @@ def note_cropped_images(sequences, config) -> None:
     for seq in {seq.dir: seq for seq in sequences}.values():  # a sequence listed twice gets one note
         note = crop_note(seq.image_size, config)
         if note is not None:
-            typer.echo(f"note: {seq.dir / 'image_2'}: {note}", err=True)
+            where = seq.dir / "image_2" if (seq.dir / "image_2").is_dir() else seq.dir  # a bag: the recording
+            typer.echo(f"note: {where}: {note}", err=True)
 
 
 def _version(value: bool) -> None:

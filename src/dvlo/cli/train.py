@@ -7,17 +7,20 @@ from pathlib import Path
 import typer
 
 from dvlo.cli.app import app, note_cropped_images
+from dvlo.cli.bag_options import with_bag_options
+from dvlo.data.bag import BagOptions
 
 
 def parse_sequences(text: str) -> list[str]:
-    """'00-06' -> 00..06; '00,02,05' -> those; mixed '00-02,07' works too. Names keep their width."""
+    """'00-06' -> 00..06; '00,02,05' -> those; mixed '00-02,07' works too. Names keep their width; any other name
+    (a bag's file name, e.g. 'drive-3.bag') is kept as it is."""
     from dvlo.errors import DvloInputError
 
     out: list[str] = []
     for part in filter(None, (p.strip() for p in text.split(","))):
-        if "-" in part:
-            a, b = part.split("-", 1)
-            if not (a.isdigit() and b.isdigit()) or int(a) > int(b):
+        a, _, b = part.partition("-")
+        if a.isdigit() and b.isdigit():
+            if int(a) > int(b):
                 raise DvloInputError(None, f"bad sequence range {part!r}: use e.g. 00-06")
             out += [f"{i:0{len(a)}d}" for i in range(int(a), int(b) + 1)]
         else:
@@ -33,12 +36,15 @@ def parse_sequences(text: str) -> list[str]:
         "  dvlo train --data data/sim --train 00-06 --val 07 --config small --out runs/small --resume\n\n"
         "  dvlo train --data data/sim --train 00-06,08-18 --val 07 --config small --init runs/small/last.pt "
         "--out runs/more\n\n"
-        "  torchrun --nproc_per_node=4 -m dvlo train --data /data/kitti --train 00-06 --val 07 --out runs/paper"
+        "  torchrun --nproc_per_node=4 -m dvlo train --data /data/kitti --train 00-06 --val 07 --out runs/paper\n\n"
+        "  dvlo train --data recordings --train drive1.bag,drive2.bag --val drive3.bag --pose-topic /odom "
+        "--lidar-topic /velodyne_points --image-topic /camera/color/image_raw --config small --out runs/robot"
     ),
 )
+@with_bag_options
 def train_cmd(
-    data: Path = typer.Option(None, "--data", help="KITTI odometry root with poses/ (with --resume: moves the run's "
-                              "data root, e.g. to another machine)."),
+    data: Path = typer.Option(None, "--data", help="KITTI odometry root with poses/, or a folder of bags named in "
+                              "--train/--val (with --resume: moves the run's data root, e.g. to another machine)."),
     train: str = typer.Option("00-06", "--train", help="Training sequences, e.g. 00-06 or 00,02."),
     val: str = typer.Option("07", "--val", help="Validation sequences: the best checkpoint is chosen on these."),
     config: str = typer.Option("paper", "--config", help="paper, small, or a JSON file of model config fields."),
@@ -70,6 +76,7 @@ def train_cmd(
                                        help="Weight of the auxiliary feature correspondence loss (not the paper's: "
                                        "0; dvlo.train.match_loss)."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    bag: BagOptions = None,
 ) -> None:
     """Train on pairs (i, i-1) with the paper's loss, augmentation and optimiser; checkpoint every epoch."""
     import json
@@ -95,6 +102,7 @@ def train_cmd(
             augment=AugmentConfig(enabled=not no_augment, probability=augment_prob),
             pairing=PairingConfig(max_gap=max_gap, reverse_probability=reverse_prob),
             optim=OptimConfig(lr=lr, lr_step_epochs=lr_step_epochs), match=MatchLossConfig(weight=match_weight),
+            bag=bag,
         )
     if resume:  # a resumed run may get a new time or step budget, and its data may have moved
         cfg = cfg.model_copy(update={"max_steps": max_steps, "max_minutes": max_minutes,

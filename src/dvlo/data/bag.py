@@ -145,6 +145,9 @@ class BagSequence:
     """One recording as an odometry sequence (see the module docstring). Frames decode lazily; the bag is reopened
     in each process that reads it (a DataLoader worker gets its own reader)."""
 
+    missing_poses = "training needs ground-truth poses: a bag has them from --pose-topic (nav_msgs/Odometry or " \
+                    "geometry_msgs/PoseStamped)"
+
     def __init__(self, path: str | Path, name: str = "00", options: BagOptions | None = None):
         from rosbags.highlevel import AnyReaderError
 

@@ -102,7 +102,8 @@ class OdometryPairs:
     ):
         for seq in sequences:
             if seq.poses is None:
-                raise DvloInputError(seq.poses_path, "training needs ground-truth poses, and this file is missing")
+                raise DvloInputError(seq.poses_path, getattr(seq, "missing_poses", "training needs ground-truth "
+                                                                     "poses, and this file is missing"))
         self.sequences = sequences
         self.augment = augment if augment is not None and augment.enabled else None
         self.seed = seed

@@ -10,6 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from dvlo.errors import DvloInputError
 from dvlo.fileio import read_config_file
 
+from dvlo.data.bag import BagOptions
 from dvlo.data.pairs import AugmentConfig, PairingConfig
 
 
@@ -40,7 +41,7 @@ class MatchLossConfig(BaseModel):
 class TrainConfig(BaseModel):
     """Everything a run needs besides the model config; saved as config.json in the run folder."""
 
-    data: str = Field(..., description="KITTI odometry root")
+    data: str = Field(..., description="KITTI odometry root, or a folder of bags named in train/val")
     train: list[str] = Field(default_factory=lambda: [f"{i:02d}" for i in range(7)])  # 00-06
     val: list[str] = Field(default_factory=lambda: ["07"])  # model selection only, never test sequences
     model: str = "paper"  # preset name or a JSON file of DVLOConfig fields
@@ -61,6 +62,7 @@ class TrainConfig(BaseModel):
     pairing: PairingConfig = PairingConfig()  # the paper's consecutive pairs; wider gaps and reversal are options
     optim: OptimConfig = OptimConfig()
     match: MatchLossConfig = MatchLossConfig()  # auxiliary correspondence loss; weight 0 (the paper) by default
+    bag: BagOptions = BagOptions()  # the topics of the bags among train/val (dvlo.data.bag); unused for KITTI
     max_steps: int | None = None  # stop after this many optimiser steps in total (CPU budgets)
     max_minutes: float | None = None  # stop cleanly, with a checkpoint, after this much wall time
     checkpoint_every_steps: int | None = None  # also save mid-epoch, so a killed run resumes near where it was

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from dvlo.data.kitti import KittiOdometrySequence
+from dvlo.data.bag import is_bag, open_sequence
 from dvlo.data.pairs import OdometryPairs, PairSample
 from dvlo.errors import DvloInputError
 from dvlo.fileio import write_text_atomic
@@ -97,8 +97,11 @@ class Trainer(EpochLoop):
         self.device = device_for(device, self.dist)
         self.model_cfg = resolve_model_config(cfg.model)
         # load: every sequence is validated before the first step
-        train_seqs = [KittiOdometrySequence(cfg.data, s) for s in cfg.train]
-        self.val_seqs = [KittiOdometrySequence(cfg.data, s) for s in cfg.val]
+        if is_bag(cfg.data):  # every name would open the same recording, validation included
+            raise DvloInputError(Path(cfg.data), "a bag is one sequence: put the bags in a folder, pass it as --data "
+                                                 "and name them in --train and --val")
+        train_seqs = [open_sequence(cfg.data, s, cfg.bag) for s in cfg.train]
+        self.val_seqs = [open_sequence(cfg.data, s, cfg.bag) for s in cfg.val]
         overlap = set(cfg.train) & set(cfg.val)
         if overlap:
             raise DvloInputError(Path(cfg.data), f"sequences {sorted(overlap)} are in both --train and --val")
