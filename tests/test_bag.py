@@ -251,6 +251,18 @@ def test_odometry_on_the_bag_equals_on_its_conversion(real_bags, tmp_path, run_c
     assert np.abs(poses["bag"][-1, [3, 7, 11]]).max() > 0.1  # it moved: not two identity trajectories
 
 
+def test_odometry_deskews_a_bag_with_its_time_field(real_bags, tmp_path, run_cli):
+    poses = {}
+    for name, extra in (("plain", ()), ("deskew", ("--deskew",))):
+        r = run_cli("odometry", "--data", real_bags["sqlite3"], "--out", tmp_path / name, "--method", "kiss-icp",
+                    *extra)
+        assert r.code == 0, r.err
+        poses[name] = np.loadtxt(tmp_path / name / "00.txt")
+    # No motion is known before frame 2: frames 0 and 1 as recorded (KISS-ICP's threads may differ at 1e-14).
+    np.testing.assert_allclose(poses["plain"][:2], poses["deskew"][:2], atol=1e-9, rtol=0)
+    assert np.abs(poses["plain"][2:] - poses["deskew"][2:]).max() > 1e-4  # then the sweeps are moved
+
+
 def test_inspect_reads_a_bag(real_bags, run_cli):
     r = run_cli("inspect", "--data", real_bags["sqlite3"], "--sequence", "13")
     assert r.code == 0, r.err
