@@ -223,19 +223,19 @@ def write_bag(path: Path, kind: str, m: Msgs, msgs: list) -> Path:
 
         path = path.with_suffix(".bag")
         with Writer(path) as writer:
-            conns = {}
-            for topic, msgtype, t, msg in msgs:
-                if topic not in conns:
-                    conns[topic] = writer.add_connection(topic, msgtype, typestore=m.ts)
-                writer.write(conns[topic], int(t), m.ts.serialize_ros1(msg, msgtype))
+            _write_all(writer, m, msgs, m.ts.serialize_ros1)
         return path
     from rosbags.rosbag2 import StoragePlugin, Writer
 
     plugin = StoragePlugin.SQLITE3 if kind == "sqlite3" else StoragePlugin.MCAP
     with Writer(path, version=9, storage_plugin=plugin) as writer:
-        conns = {}
-        for topic, msgtype, t, msg in msgs:
-            if topic not in conns:
-                conns[topic] = writer.add_connection(topic, msgtype, typestore=m.ts)
-            writer.write(conns[topic], int(t), m.ts.serialize_cdr(msg, msgtype))
+        _write_all(writer, m, msgs, m.ts.serialize_cdr)
     return path
+
+
+def _write_all(writer, m: Msgs, msgs: list, serialize) -> None:
+    conns = {}
+    for topic, msgtype, t, msg in msgs:
+        if topic not in conns:
+            conns[topic] = writer.add_connection(topic, msgtype, typestore=m.ts)
+        writer.write(conns[topic], int(t), serialize(msg, msgtype))

@@ -49,6 +49,7 @@ from dvlo.data.ros_messages import (
     time_field_seconds,
 )
 from dvlo.errors import DvloInputError, FrameError
+from dvlo.fileio import read_lines
 
 POINT_CLOUD = "sensor_msgs/msg/PointCloud2"
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
@@ -97,12 +98,9 @@ def open_sequence(data: str | Path, sequence: str | None, bag: BagOptions | None
 def read_extrinsics(path: str | Path) -> np.ndarray:
     """The LiDAR -> camera transform from a text file: 16 numbers (4x4), 12 (3x4), or a KITTI calib 'Tr:' line."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as e:
-        raise DvloInputError(path, f"cannot read extrinsics ({e.__class__.__name__})") from None
-    lines = [line.split(":", 1)[1] for line in text.splitlines() if line.strip().startswith("Tr:")]
-    body = lines[0] if lines else text
+    text = read_lines(path, "extrinsics")
+    lines = [line.split(":", 1)[1] for line in text if line.strip().startswith("Tr:")]
+    body = lines[0] if lines else " ".join(text)
     try:
         nums = np.array([float(v) for v in body.replace(",", " ").replace("[", " ").replace("]", " ").split()])
     except ValueError:
