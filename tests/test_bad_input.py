@@ -175,7 +175,7 @@ def test_a_one_frame_sequence_is_refused_before_the_run(sequence_root, run_cli, 
     (sequence_root / SEQ / "times.txt").write_text("0\n")
     poses = (sequence_root / "poses" / "00.txt").read_text().splitlines()
     (sequence_root / "poses" / "00.txt").write_text(poses[0] + "\n")
-    assert_one_line_exit(_odometry(run_cli, sequence_root, tmp_path / "odo"), 2, "velodyne", "at least 2")
+    assert_one_line_exit(_odometry(run_cli, sequence_root, tmp_path / "odo"), 2, "sequences/00", "at least 2")
     assert not (tmp_path / "odo").exists()
 
 

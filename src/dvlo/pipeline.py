@@ -19,6 +19,7 @@ from tqdm import tqdm
 from dvlo.data.calib import Calib
 from dvlo.data.dropouts import DropoutDetector, dropout_warning, returns
 from dvlo.data.kitti import KittiOdometrySequence
+from dvlo.deskew import ConstantVelocity, azimuth_times, field_times
 from dvlo.errors import FrameError
 from dvlo.fileio import write_text_atomic
 from dvlo.machine import cpu_counters, machine_description, steal_share
@@ -88,12 +89,14 @@ def make_odometry(method: str, calib: Calib, checkpoint: str | Path | None = Non
 
 
 def run_sequence(seq: KittiOdometrySequence, odometry, method: str, device: str = "cpu",
-                 frames: int | None = None, progress: bool = True, strict: bool = False,
+                 frames: int | None = None, progress: bool = True, strict: bool = False, deskew: bool = False,
                  warn: Callable[[str], None] = _stderr) -> OdometryRun:
     """Stream every frame through `odometry.step`; a bad frame stops the run with its index and file.
 
     A dropped scan (`dvlo.data.dropouts`) is not registered: `warn` is told, naming the frame, and the frame gets
     the previous frame's motion; the next frame is registered against the last good one. `strict` stops instead.
+    `deskew` moves each scan's points to the middle of its sweep first (`dvlo.deskew`), with the velocity of the
+    last two poses, for either method alike.
     """
     import torch
 
@@ -102,6 +105,7 @@ def run_sequence(seq: KittiOdometrySequence, odometry, method: str, device: str 
     ms = np.full(n, np.nan)
     counters = cpu_counters()
     detect, motion, dropped = DropoutDetector(), np.eye(4), []  # motion: the last frame's, frame i -> i−1
+    deskewer = ConstantVelocity() if deskew else None
     # disable=None: a bar on a terminal only, so a log or a caller's pipe gets the error line alone.
     for i in tqdm(range(n), desc=f"{method} {seq.name}", unit="frame", disable=None if progress else True):
         scan, image = seq.scan(i), seq.image(i)
@@ -113,6 +117,8 @@ def run_sequence(seq: KittiOdometrySequence, odometry, method: str, device: str 
             dropped.append(i)
             lidar_poses[i] = lidar_poses[i - 1] @ motion if i else np.eye(4)
             continue
+        if deskewer is not None:
+            scan = deskewer(scan, sweep_times(seq, i, scan))
         t0 = time.perf_counter()
         try:
             pose = odometry.step(scan, image)
@@ -124,9 +130,22 @@ def run_sequence(seq: KittiOdometrySequence, odometry, method: str, device: str 
         if i:
             motion = np.linalg.inv(lidar_poses[i - 1]) @ pose
         lidar_poses[i] = pose
+        if deskewer is not None:
+            deskewer.update(pose, float(seq.times[i]))
     # LiDAR poses in LiDAR frame 0 -> cam0 poses in cam0 frame 0: W_cam = Tr · W_lidar · Tr⁻¹ (evaluation.md).
     return OdometryRun(seq.name, method, seq.calib.lidar_to_cam(lidar_poses), ms, device, torch.get_num_threads(),
                        steal_share(counters, cpu_counters()), dropped)
+
+
+def sweep_times(seq, i: int, scan: np.ndarray) -> np.ndarray:
+    """[N] s of each point of scan i relative to the middle of its sweep: from the cloud's time field where the
+    sequence has one (a bag's `point_times`), else from the azimuth, with the sweep lasting the median frame
+    interval (a spinning scanner sweeps once a frame; KITTI: 0.1 s)."""
+    field = getattr(seq, "point_times", lambda _: None)(i)
+    if field is not None:
+        return field_times(field)
+    period = float(np.median(np.diff(seq.times))) if len(seq.times) > 1 else 0.1
+    return azimuth_times(scan[:, :3], period)
 
 
 def write_run(run: OdometryRun, out_dir: str | Path) -> Path:
