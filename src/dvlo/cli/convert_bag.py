@@ -9,6 +9,7 @@ import typer
 
 from dvlo.cli.app import app
 from dvlo.cli.bag_options import open_data, with_bag_options
+from dvlo.cli.options import writable_dir
 from dvlo.data.bag import BagOptions, is_bag
 from dvlo.errors import DvloInputError
 
@@ -46,11 +47,10 @@ def convert_bag_cmd(
 
     if not _SEQUENCE.match(sequence):
         raise typer.BadParameter(f"{sequence!r}: use letters, digits, '_' or '-' (e.g. 00)", param_hint="--sequence")
-    if out.exists() and not out.is_dir():
-        raise DvloInputError(out, "output exists and is not a folder")
     if not is_bag(bag_file):
         raise DvloInputError(bag_file, "not a bag (.bag, .mcap, or a ROS 2 folder with metadata.yaml)")
     seq = open_data(bag_file, sequence, bag)  # checks the whole bag before anything is written
+    writable_dir(out, "OUT")
     with atomic_dir(out) as tmp:
         writer = KittiOdometryWriter(tmp, sequence)
         for i in tqdm(range(len(seq)), desc=f"convert {bag_file.name}", unit="frame", disable=None):
