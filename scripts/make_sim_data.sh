@@ -6,7 +6,7 @@
 # validation: 07 (seed 1, the trainer's selector of runs 1-4), 19 and 25 (seeds 2001-2002, added after run 3 to
 # choose between runs; `--val 07,19,25`) and 39-42 (seeds 2003-2006, added for run 16); 43-48 training (run 17).
 # Test: 21-24, seeds 3001-3004, used by no training run and no choice.
-# 5550 training, 1050 validation, 800 retired-test (21-24) and 1400 test (50-56) frames: about 45 minutes for all on the 2-core AMD host of 2026-12-17
+# 5550 training, 1350 validation, 800 retired-test (21-24) and 1400 test (50-56) frames: about 45 minutes for all on the 2-core AMD host of 2026-12-17
 # (2 workers; tunnels and highways render at 3-4 frames/s, towns at 2-3).
 set -euo pipefail
 TRAIN=${1:-data/sim}
@@ -58,6 +58,11 @@ for spec in 39:urban:2003 40:suburban:2004 41:tunnel:2005 42:mixed:2006; do
   IFS=: read -r seq preset seed <<< "$spec"
   drive "$TRAIN" "$seq" "$preset" "$seed"
 done
+# Sharp-turn validation for the direct alignment's choices (2026-12-18; the validation above has no turn that
+# --align under-turns): 60 and 61 replay the stretches of KITTI 00 with the sharpest 2-s turns that no other sequence
+# replays (81° and 69° in 2 s, at 9.4 and 8.0 m/s), seeds 2007-2008.
+replay "$TRAIN" 60 00 3550 mixed 2007
+replay "$TRAIN" 61 00 650 urban 2008
 # Run 17 (2026-12-17: in tunnels the network recalled one speed, and every tunnel drive above keeps one cruise speed):
 # 43-46 drive the same straight tunnel at speeds that change every 2-4 s (scripts/straight_trajectory.py, seeds
 # 1-4; the simulator lays tunnels only under straight replayed paths), 47-48 replay KITTI 01's highway further in.

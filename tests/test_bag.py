@@ -219,6 +219,39 @@ def test_a_bad_frame_says_which(tmp_path, raw):
         seq.image(2)
 
 
+@pytest.mark.parametrize("kind", ["ros1", "mcap"])
+def test_a_truncated_bag_fails_as_bad_input_only(tmp_path, raw, kind):
+    """A recording cut short (the recorder killed): whatever rosbags then raises, the reader says which file (and
+    frame), as bad input; it never lets another error type out."""
+    bag = write_frames_bag(tmp_path / "b", kind, raw, 3, BagSpec())
+    path = bag if bag.is_file() else next(bag.glob("*.mcap"))
+    path.write_bytes(path.read_bytes()[: path.stat().st_size * 2 // 3])
+    try:
+        seq = BagSequence(bag, "13", BagOptions())
+        for i in range(len(seq)):
+            seq.scan(i), seq.image(i)
+    except DvloInputError as e:
+        assert e.path == bag
+    else:
+        pytest.fail("a corrupt bag read without an error")
+
+
+def test_a_read_error_mid_run_names_the_frame(real_bags, monkeypatch):
+    """A chunk that fails to read after the bag was indexed (a disk error, a bad block): a FrameError, not a crash."""
+    import struct
+
+    seq = BagSequence(real_bags["mcap"], "13", BagOptions())
+    reader = seq._live_reader()
+
+    def broken(*args, **kwargs):
+        raise struct.error("unpack requires a buffer of 8 bytes")
+        yield
+
+    monkeypatch.setattr(reader, "messages", broken)
+    with pytest.raises(FrameError, match="frame 1: /velodyne_points: unreadable message .* \\(error\\)"):
+        seq.scan(1)
+
+
 # --------------------------------------------------------------------------------------------- the commands
 
 

@@ -361,9 +361,13 @@ class BagSequence:
         reader = self._live_reader()
         conns = [c for c in reader.connections if c.topic == stream.topic]
         t, rank = int(stream.bag_times[k]), int(stream.rank[k])
-        for m, (conn, _, raw) in enumerate(reader.messages(connections=conns, start=t, stop=t + 1)):
-            if m == rank:
-                return reader.deserialize(raw, conn.msgtype)
+        try:
+            for m, (conn, _, raw) in enumerate(reader.messages(connections=conns, start=t, stop=t + 1)):
+                if m == rank:
+                    return reader.deserialize(raw, conn.msgtype)
+        except Exception as e:  # a corrupt chunk or message: rosbags, its decompressors and struct raise many types
+            raise FrameError(self.path, frame, f"{stream.topic}: unreadable message at bag time {t} ns "
+                                               f"({type(e).__name__})") from None
         raise FrameError(self.path, frame, f"{stream.topic} message at bag time {t} ns is gone")
 
     def cloud(self, i: int) -> Cloud:
