@@ -33,6 +33,8 @@ def parse_sequences(text: str) -> list[str]:
         "  dvlo train --data data/sim --train 00-06 --val 07 --config small --out runs/small --resume\n\n"
         "  dvlo train --data data/sim --train 00-06,08-18 --val 07 --config small --init runs/small/last.pt "
         "--out runs/more\n\n"
+        "  dvlo train --data data/sim --train 00-06 --val 07 --config small --init runs/small/last.pt "
+        "--dense-aux-weight 1 --out runs/dense\n\n"
         "  torchrun --nproc_per_node=4 -m dvlo train --data /data/kitti --train 00-06 --val 07 --out runs/paper"
     ),
 )
@@ -69,6 +71,10 @@ def train_cmd(
     match_weight: float = typer.Option(0.0, "--match-weight", min=0.0,
                                        help="Weight of the auxiliary feature correspondence loss (not the paper's: "
                                        "0; dvlo.train.match_loss)."),
+    dense_aux_weight: float = typer.Option(0.0, "--dense-aux-weight", min=0.0,
+                                           help="Weight of the auxiliary dense motion loss: each level's points "
+                                           "moved by its pose against T_gt (not the paper's: 0; "
+                                           "dvlo.train.dense_loss)."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
 ) -> None:
     """Train on pairs (i, i-1) with the paper's loss, augmentation and optimiser; checkpoint every epoch."""
@@ -95,6 +101,7 @@ def train_cmd(
             augment=AugmentConfig(enabled=not no_augment, probability=augment_prob),
             pairing=PairingConfig(max_gap=max_gap, reverse_probability=reverse_prob),
             optim=OptimConfig(lr=lr, lr_step_epochs=lr_step_epochs), match=MatchLossConfig(weight=match_weight),
+            dense_aux_weight=dense_aux_weight,
         )
     if resume:  # a resumed run may get a new time or step budget, and its data may have moved
         cfg = cfg.model_copy(update={"max_steps": max_steps, "max_minutes": max_minutes,

@@ -61,6 +61,11 @@ class TrainConfig(BaseModel):
     pairing: PairingConfig = PairingConfig()  # the paper's consecutive pairs; wider gaps and reversal are options
     optim: OptimConfig = OptimConfig()
     match: MatchLossConfig = MatchLossConfig()  # auxiliary correspondence loss; weight 0 (the paper) by default
+    # Dense motion loss (`dvlo.train.dense_loss`, not the paper's): weight × Σ_l w_l · mean_p ‖T_l p − T_gt p‖ over
+    # each level's valid points, added to the paper's loss. 0 (the paper's loss, bit for bit) by default. A training
+    # value, not a DVLOConfig one: the network and its weights are the same either way, so a checkpoint trained with
+    # it still loads as (and `--init`s) the paper config; config.json and the checkpoints' `extra` record it.
+    dense_aux_weight: float = Field(0.0, ge=0.0)
     max_steps: int | None = None  # stop after this many optimiser steps in total (CPU budgets)
     max_minutes: float | None = None  # stop cleanly, with a checkpoint, after this much wall time
     checkpoint_every_steps: int | None = None  # also save mid-epoch, so a killed run resumes near where it was

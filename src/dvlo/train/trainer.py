@@ -29,6 +29,7 @@ from dvlo.machine import denormals_flushed
 from dvlo.model.config import PRESETS, DVLOConfig
 from dvlo.model.inputs import FrameBatch, batch_frames
 from dvlo.train.config import TrainConfig, resolve_config
+from dvlo.train.dense_loss import dense_loss
 from dvlo.train.distributed import DistInfo, barrier, device_for, init_distributed, shutdown
 from dvlo.train.logger import RunLogger
 from dvlo.train.loop import EpochLoop
@@ -131,7 +132,9 @@ class Trainer(EpochLoop):
         self.epoch, self.step_in_epoch, self.global_step = 0, 0, 0
         # Model selection score on the validation sequences: mean t_rel, or ATE where they are all under 100 m.
         self.best_score, self.best_metric = math.inf, None
-        fields = LOG_FIELDS + (["match"] if cfg.match.weight > 0 else [])  # runs without it keep their CSV columns
+        # runs without the auxiliary losses keep their CSV columns
+        fields = LOG_FIELDS + (["match"] if cfg.match.weight > 0 else []) + (
+            ["dense"] + [f"dense_l{l}" for l in range(4)] if cfg.dense_aux_weight > 0 else [])
         self.logger = RunLogger(self.run_dir, fields=fields, enabled=self.dist.is_main)
         if resume:
             self._load(self.run_dir / "state.pt")
@@ -177,7 +180,7 @@ class Trainer(EpochLoop):
 
     def _meta(self) -> dict:
         return {"epoch": self.epoch, "global_step": self.global_step, "data": self.cfg.data,
-                "train": self.cfg.train, "val": self.cfg.val}
+                "train": self.cfg.train, "val": self.cfg.val, "dense_aux_weight": self.cfg.dense_aux_weight}
 
     # ---- one step --------------------------------------------------------------------------------------------
     def train_step(self, batch: PairBatch) -> dict[str, float]:
@@ -186,11 +189,15 @@ class Trainer(EpochLoop):
 
     def _train_step(self, batch: PairBatch) -> dict[str, float]:
         batch = batch.to(self.device)
-        match = self.cfg.match.weight > 0
-        out = self.ddp(batch.source, batch.target, return_levels=match)
-        if match:
+        match, dense = self.cfg.match.weight > 0, self.cfg.dense_aux_weight > 0
+        out = self.ddp(batch.source, batch.target, return_levels=match or dense)
+        if match or dense:
             out, f1, f2 = out
         loss, parts = self.model.compute_loss(out, batch.T_gt)
+        if dense:  # the auxiliary dense motion loss (not the paper's; `dvlo.train.dense_loss`)
+            d, levels = dense_loss(out.quats, out.trans, f1, batch.T_gt, self.model_cfg.loss_level_weights)
+            loss = loss + self.cfg.dense_aux_weight * d
+            parts.update(dense=d.item(), **levels)
         if match:  # the auxiliary correspondence loss (not the paper's; `dvlo.train.match_loss`)
             m = match_loss(f1, f2, batch.T_gt, self.model_cfg.level_grids, self.cfg.match)
             loss = loss + self.cfg.match.weight * m
