@@ -86,6 +86,35 @@ class PairCollate:
         return PairBatch(frames("xyz1", "image1", "aug1"), frames("xyz2", "image2", "aug2"), T_gt)
 
 
+@torch.no_grad()
+def stream_sequences(model, seqs: list[KittiOdometrySequence],
+                     device: torch.device | str = "cpu") -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Each sequence through the streaming odometry in eval mode, as a user runs it -> {name: (ground truth, estimate)}
+    cam0 poses `[n, 4, 4]`. The model's training mode is restored. (The trainer's validation, and
+    scripts/validate_checkpoints.py for checkpoints after the fact.)"""
+    from dvlo.odometry import Odometry
+    from dvlo.pipeline import run_sequence
+
+    was_training = model.training
+    model.eval()
+    pairs = {}
+    for seq in seqs:
+        odo = Odometry(model, seq.calib, device=device)
+        run = run_sequence(seq, odo, "dvlo", str(device), progress=False)
+        pairs[seq.name] = (seq.poses, run.poses_cam0)
+    model.train(was_training)
+    return pairs
+
+
+def validation_fields(metrics: dict) -> dict[str, float | None]:
+    """`evaluate_trajectories`' dict -> the validation columns of log.csv."""
+    m, pooled = metrics["mean"], metrics["pooled"]
+    # Beside the devkit's t_rel of few segments, the per-frame RPE pooled over every validation frame pair: a
+    # steadier measure of the learned motion (one 150-frame drive's t_rel swings by points between epochs).
+    return {"val_t_rel": m.get("t_rel"), "val_r_rel": m.get("r_rel"), "val_ate": m.get("ate_rmse"),
+            "val_rpe_t": pooled["rpe_trans_mean"], "val_rpe_r": pooled["rpe_rot_mean"]}
+
+
 class Trainer(EpochLoop):
     def __init__(self, cfg: TrainConfig, run_dir: str | Path, resume: bool = False, device: str = "cpu",
                  progress: bool = True):
@@ -212,25 +241,10 @@ class Trainer(EpochLoop):
         return parts
 
     # ---- validation: whole sequences through the streaming odometry, as a user runs them ---------------------
-    @torch.no_grad()
     def validate(self) -> dict[str, float | None]:
         from dvlo.metrics.report import evaluate_trajectories
-        from dvlo.odometry import Odometry
-        from dvlo.pipeline import run_sequence
 
-        self.model.eval()
-        pairs = {}
-        for seq in self.val_seqs:
-            odo = Odometry(self.model, seq.calib, device=self.device)
-            run = run_sequence(seq, odo, "dvlo", str(self.device), progress=False)
-            pairs[seq.name] = (seq.poses, run.poses_cam0)
-        self.model.train()
-        metrics = evaluate_trajectories(pairs)
-        m, pooled = metrics["mean"], metrics["pooled"]
-        # Beside the devkit's t_rel of few segments, the per-frame RPE pooled over every validation frame pair: a
-        # steadier measure of the learned motion (one 150-frame drive's t_rel swings by points between epochs).
-        return {"val_t_rel": m.get("t_rel"), "val_r_rel": m.get("r_rel"), "val_ate": m.get("ate_rmse"),
-                "val_rpe_t": pooled["rpe_trans_mean"], "val_rpe_r": pooled["rpe_rot_mean"]}
+        return validation_fields(evaluate_trajectories(stream_sequences(self.model, self.val_seqs, self.device)))
 
     # ---- the loop (dvlo.train.loop) ----------------------------------------------------------------------
     def fit(self) -> dict:
