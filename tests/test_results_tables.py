@@ -4,23 +4,13 @@ file changed without the documents, fails here. `python scripts/results_tables.p
 
 from __future__ import annotations
 
-import importlib.util
 import re
-from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+from conftest import REPO, load_script
 
-
-def _load_script():
-    spec = importlib.util.spec_from_file_location("results_tables", REPO / "scripts" / "results_tables.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-rt = _load_script()
+rt = load_script("results_tables")
 README = (REPO / "README.md").read_text()
 MODEL_CARD = (REPO / "MODEL_CARD.md").read_text()
 

@@ -2,20 +2,10 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _load_script():
-    spec = importlib.util.spec_from_file_location("validate_checkpoints", REPO / "scripts" / "validate_checkpoints.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from conftest import load_script
 
 
 def _straight(n: int, step: float) -> np.ndarray:
@@ -30,7 +20,7 @@ def test_paired_rpe_by_hand():
     long, B exact. Per drive B − A is +0.1 and −0.2 m; pooled over the 40 frame pairs (10·0.1 − 30·0.2) / 40 =
     −0.125 m; its standard error from the two drives' frame-weighted spread: weights 1/4, 3/4, deviations +0.225,
     −0.075, so sqrt((0.0625·0.050625 + 0.5625·0.005625)·2) = 0.1125 m. No rotation error anywhere."""
-    vc = _load_script()
+    vc = load_script("validate_checkpoints")
     gt_x, gt_y = _straight(11, 1.0), _straight(31, 1.0)
     a = {"x": (gt_x, gt_x), "y": (gt_y, _straight(31, 1.2))}
     b = {"x": (gt_x, _straight(11, 0.9)), "y": (gt_y, gt_y)}
