@@ -29,6 +29,7 @@ from dvlo.machine import denormals_flushed
 from dvlo.model.config import PRESETS, DVLOConfig
 from dvlo.model.inputs import FrameBatch, batch_frames
 from dvlo.train.config import TrainConfig, resolve_config
+from dvlo.train.dense_loss import dense_loss
 from dvlo.train.distributed import DistInfo, barrier, device_for, init_distributed, shutdown
 from dvlo.train.logger import RunLogger
 from dvlo.train.loop import EpochLoop
@@ -85,6 +86,35 @@ class PairCollate:
         return PairBatch(frames("xyz1", "image1", "aug1"), frames("xyz2", "image2", "aug2"), T_gt)
 
 
+@torch.no_grad()
+def stream_sequences(model, seqs: list[KittiOdometrySequence],
+                     device: torch.device | str = "cpu") -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Each sequence through the streaming odometry in eval mode, as a user runs it -> {name: (ground truth, estimate)}
+    cam0 poses `[n, 4, 4]`. The model's training mode is restored. (The trainer's validation, and
+    scripts/validate_checkpoints.py for checkpoints after the fact.)"""
+    from dvlo.odometry import Odometry
+    from dvlo.pipeline import run_sequence
+
+    was_training = model.training
+    model.eval()
+    pairs = {}
+    for seq in seqs:
+        odo = Odometry(model, seq.calib, device=device)
+        run = run_sequence(seq, odo, "dvlo", str(device), progress=False)
+        pairs[seq.name] = (seq.poses, run.poses_cam0)
+    model.train(was_training)
+    return pairs
+
+
+def validation_fields(metrics: dict) -> dict[str, float | None]:
+    """`evaluate_trajectories`' dict -> the validation columns of log.csv."""
+    m, pooled = metrics["mean"], metrics["pooled"]
+    # Beside the devkit's t_rel of few segments, the per-frame RPE pooled over every validation frame pair: a
+    # steadier measure of the learned motion (one 150-frame drive's t_rel swings by points between epochs).
+    return {"val_t_rel": m.get("t_rel"), "val_r_rel": m.get("r_rel"), "val_ate": m.get("ate_rmse"),
+            "val_rpe_t": pooled["rpe_trans_mean"], "val_rpe_r": pooled["rpe_rot_mean"]}
+
+
 class Trainer(EpochLoop):
     def __init__(self, cfg: TrainConfig, run_dir: str | Path, resume: bool = False, device: str = "cpu",
                  progress: bool = True):
@@ -134,7 +164,9 @@ class Trainer(EpochLoop):
         self.epoch, self.step_in_epoch, self.global_step = 0, 0, 0
         # Model selection score on the validation sequences: mean t_rel, or ATE where they are all under 100 m.
         self.best_score, self.best_metric = math.inf, None
-        fields = LOG_FIELDS + (["match"] if cfg.match.weight > 0 else [])  # runs without it keep their CSV columns
+        # runs without the auxiliary losses keep their CSV columns
+        fields = LOG_FIELDS + (["match"] if cfg.match.weight > 0 else []) + (
+            ["dense"] + [f"dense_l{l}" for l in range(4)] if cfg.dense_aux_weight > 0 else [])
         self.logger = RunLogger(self.run_dir, fields=fields, enabled=self.dist.is_main)
         if resume:
             self._load(self.run_dir / "state.pt")
@@ -180,7 +212,7 @@ class Trainer(EpochLoop):
 
     def _meta(self) -> dict:
         return {"epoch": self.epoch, "global_step": self.global_step, "data": self.cfg.data,
-                "train": self.cfg.train, "val": self.cfg.val}
+                "train": self.cfg.train, "val": self.cfg.val, "dense_aux_weight": self.cfg.dense_aux_weight}
 
     # ---- one step --------------------------------------------------------------------------------------------
     def train_step(self, batch: PairBatch) -> dict[str, float]:
@@ -189,11 +221,15 @@ class Trainer(EpochLoop):
 
     def _train_step(self, batch: PairBatch) -> dict[str, float]:
         batch = batch.to(self.device)
-        match = self.cfg.match.weight > 0
-        out = self.ddp(batch.source, batch.target, return_levels=match)
-        if match:
+        match, dense = self.cfg.match.weight > 0, self.cfg.dense_aux_weight > 0
+        out = self.ddp(batch.source, batch.target, return_levels=match or dense)
+        if match or dense:
             out, f1, f2 = out
         loss, parts = self.model.compute_loss(out, batch.T_gt)
+        if dense:  # the auxiliary dense motion loss (not the paper's; `dvlo.train.dense_loss`)
+            d, levels = dense_loss(out.quats, out.trans, f1, batch.T_gt, self.model_cfg.loss_level_weights)
+            loss = loss + self.cfg.dense_aux_weight * d
+            parts.update(dense=d.item(), **levels)
         if match:  # the auxiliary correspondence loss (not the paper's; `dvlo.train.match_loss`)
             m = match_loss(f1, f2, batch.T_gt, self.model_cfg.level_grids, self.cfg.match)
             loss = loss + self.cfg.match.weight * m
@@ -208,25 +244,10 @@ class Trainer(EpochLoop):
         return parts
 
     # ---- validation: whole sequences through the streaming odometry, as a user runs them ---------------------
-    @torch.no_grad()
     def validate(self) -> dict[str, float | None]:
         from dvlo.metrics.report import evaluate_trajectories
-        from dvlo.odometry import Odometry
-        from dvlo.pipeline import run_sequence
 
-        self.model.eval()
-        pairs = {}
-        for seq in self.val_seqs:
-            odo = Odometry(self.model, seq.calib, device=self.device)
-            run = run_sequence(seq, odo, "dvlo", str(self.device), progress=False)
-            pairs[seq.name] = (seq.poses, run.poses_cam0)
-        self.model.train()
-        metrics = evaluate_trajectories(pairs)
-        m, pooled = metrics["mean"], metrics["pooled"]
-        # Beside the devkit's t_rel of few segments, the per-frame RPE pooled over every validation frame pair: a
-        # steadier measure of the learned motion (one 150-frame drive's t_rel swings by points between epochs).
-        return {"val_t_rel": m.get("t_rel"), "val_r_rel": m.get("r_rel"), "val_ate": m.get("ate_rmse"),
-                "val_rpe_t": pooled["rpe_trans_mean"], "val_rpe_r": pooled["rpe_rot_mean"]}
+        return validation_fields(evaluate_trajectories(stream_sequences(self.model, self.val_seqs, self.device)))
 
     # ---- the loop (dvlo.train.loop) ----------------------------------------------------------------------
     def fit(self) -> dict:
