@@ -107,18 +107,6 @@ def test_a_second_start_at_the_previous_motion_rescues_a_network_far_off(tunnel)
     assert np.array_equal(al.refine(T_true, cur, prev, prior=previous), al.refine(T_true, cur, prev))
 
 
-def test_a_turn_the_network_misses_opens_the_second_start_only_with_prior_gap_deg():
-    """In a turn the network's translation is about right and its yaw short: the translation gap (5 cm here) stays
-    shut, and only `prior_gap_deg` lets the previous motion's turn be tried."""
-    import torch
-
-    reached = torch.as_tensor(_perturbed(np.eye(4), np.array([1.0, 0.0, 0.0]), 0.0))
-    prior = torch.as_tensor(_perturbed(np.eye(4), np.array([1.05, 0.0, 0.0]), 1.2))
-    assert not DirectAligner(kitti_calib())._another_guess(prior, reached)
-    assert DirectAligner(kitti_calib(), AlignmentConfig(prior_gap_deg=1.0))._another_guess(prior, reached)
-    assert not DirectAligner(kitti_calib(), AlignmentConfig(prior_gap_deg=1.5))._another_guess(prior, reached)
-
-
 def test_real_kitti_frames_converge_to_one_pose_near_the_oxts_motion(real_data):
     """Real KITTI raw: the scans are not motion-compensated and OXTS is not exact, so the check is that the
     alignment started 0.3 m off lands where the one started at the OXTS motion lands, within 0.12 m of OXTS."""

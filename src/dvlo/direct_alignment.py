@@ -90,9 +90,6 @@ class AlignmentConfig:
     # alignment from the network's T ends farther than `prior_gap` from it (on a highway the network can be a metre
     # off, outside the alignment's reach; validation 25: t_rel 0.67 → 0.09 %)
     prior_gap: float = 0.1  # m
-    prior_gap_deg: float | None = None  # ... or turns farther than this from it (°); None: the translation alone
-    # decides. In a turn the network under-turns while its translation is about right, so the translation gap never
-    # opens and the previous motion's turn is never tried.
     photometric_tolerance: float = 0.05  # how much (relative) the photometric cost may rise where the LiDAR term
     # moved the pose (a strict "lower" refused a LiDAR-led 0.14 m correction of validation 07's frame 86 for a 1 %
     # rise, the images there pulling forward)
@@ -328,7 +325,7 @@ class DirectAligner:
         if prior is not None:
             reached = accepted[0][0] if accepted else T_net  # where the network's start ended
             T_prior = torch.as_tensor(prior, dtype=torch.float64)
-            if self._another_guess(T_prior, reached):
+            if float((T_prior[:3, 3] - reached[:3, 3]).norm()) > cfg.prior_gap:  # the prior is another guess
                 accepted += self._kept(T_prior, T_net, p, q, x, xn, cur, prev)
         if not accepted:
             self.refused += 1
@@ -337,17 +334,6 @@ class DirectAligner:
             seen = torch.stack([self.visible(_moved(Tk, p), prev) for Tk, _, _ in accepted]).all(0)
             accepted.sort(key=lambda r: self._cost(r[0], r[1], r[2], p[:, seen], cur, prev))
         return accepted[0][0].numpy()
-
-    def _another_guess(self, T_prior: Tensor, reached: Tensor) -> bool:
-        """Whether the prior lies farther from where the network's start ended than `prior_gap` (m) or, when set,
-        `prior_gap_deg`: then it is a second guess worth a start of its own."""
-        cfg = self.config
-        if float((T_prior[:3, 3] - reached[:3, 3]).norm()) > cfg.prior_gap:
-            return True
-        if cfg.prior_gap_deg is None:
-            return False
-        turn = torch.linalg.inv(reached[:3, :3]) @ T_prior[:3, :3]  # [3, 3]
-        return float(torch.rad2deg(rotation_angle(turn[None]))[0]) > cfg.prior_gap_deg
 
     def _kept(self, T0, T_net, p, q, x, xn, cur: AlignFrame, prev: AlignFrame) -> list[tuple[Tensor, float, float]]:
         """Gauss-Newton from T0: [(Tk, a, b)] if the acceptance keeps its result, else []."""
