@@ -6,8 +6,8 @@ Used by `dvlo odometry`, `dvlo demo` and the benchmarks, for DVLO and for KISS-I
 from __future__ import annotations
 
 import json
-import time
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path

@@ -7,8 +7,8 @@ from pathlib import Path
 import typer
 
 from dvlo.cli.app import app, note_cropped_images
-from dvlo.cli.options import check_device, writable_dir
 from dvlo.cli.bag_options import open_data, with_bag_options
+from dvlo.cli.options import check_device, writable_dir
 from dvlo.data.bag import BagOptions
 
 

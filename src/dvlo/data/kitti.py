@@ -57,7 +57,7 @@ def read_scan(path: str | Path) -> np.ndarray:
             bad = int(np.argwhere(~np.isfinite(scan).all(axis=1))[0, 0])
             raise DvloInputError(path, f"point {bad} holds NaN or inf")
         raise DvloInputError(path, "not a float32 x, y, z, reflectance scan: over 1 % of its points lie beyond "
-                                   "1e5 m or are denormal")
+                                   "1e5 m or within 1e-10 m of an axis without being 0")
     return scan.copy()  # frombuffer views read-only bytes
 
 
