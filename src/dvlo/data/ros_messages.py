@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dvlo.geometry.numpy_se3 import quat_to_matrix
+
 # ------------------------------------------------------------------------------------------------ PointCloud2
 
 # sensor_msgs/PointField datatypes -> numpy scalar types (little-endian; a big-endian cloud swaps them).
@@ -272,11 +274,8 @@ def transform_matrix(tf) -> np.ndarray:
     n = np.linalg.norm(q)
     if not np.isfinite(q).all() or n == 0:
         raise ValueError("transform has a zero or non-finite rotation quaternion")
-    w, x, y, z = q / n
     T = np.eye(4)
-    T[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                 [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                 [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+    T[:3, :3] = quat_to_matrix(q)  # normalises
     T[:3, 3] = [tf.translation.x, tf.translation.y, tf.translation.z]
     return T
 
