@@ -56,7 +56,7 @@ def _first_error(e: ValueError) -> str:
     return str(e).splitlines()[0]
 
 
-# A temporary is named after its file, the writing process and a random part: .NAME.PID.XXXXXXXX.tmp[.suffix].
+# A temporary is named after its file, the writing process and 8 random characters: .NAME.PID.RANDOM.tmp[.suffix].
 # The PID lets a later run tell a temporary of a killed process (SIGKILL runs no cleanup) from one being written.
 _TEMPORARY = re.compile(r"^\..+\.(?P<pid>\d+)\.[A-Za-z0-9_]{8}\.tmp(\.[A-Za-z0-9]+)?$")
 
