@@ -4,9 +4,10 @@
     .venv/bin/python benchmarks/gpu_check.py --device cpu --smoke --out X  # the same steps on the CPU, tiny sizes
 
 1. the CPU/CUDA agreement test (`tests/test_model_shapes.py::test_cpu_and_cuda_agree`; it skips without CUDA);
-2. `benchmarks/latency.py --device DEVICE --compile`: the streaming step of every variant, eager and compiled
-   (torch.compile with dynamic shapes; on CUDA inductor's Triton kernels), with its JSON (`--smoke`: the small
-   preset, 3 frames, no compiled row);
+2. `benchmarks/latency.py --device DEVICE --compile`: the streaming step of every variant eagerly, and the cluster
+   network with static shapes eagerly, compiled (torch.compile, inductor's Triton kernels on CUDA) and compiled
+   with CUDA graphs (mode "reduce-overhead"), with its JSON (`--smoke`: the small preset, 3 frames, no compiled
+   row);
 3. a timed run of `dvlo train --config paper` (200 steps, batch 8; `--smoke`: 3 steps of the small preset) on a
    sequence simulated first (the GPU machine has no data): pairs/s from its log and the wall time.
 Writes OUT/gpu_check.json, plus each step's raw output beside it. A step that fails is recorded with its exit code

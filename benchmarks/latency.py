@@ -48,6 +48,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from dvlo.compiled import cache_dir
 from dvlo.machine import cpu_counters, cpu_name, format_steal, keep_freed_memory, steal_share, thread_scaling
 
 REPO = Path(__file__).resolve().parents[1]
@@ -73,13 +74,13 @@ class DvloRunner:
     """One DVLO variant streaming through its own `Odometry` (its own weights, seed 0, and its kept encoding)."""
 
     def __init__(self, name: str, cfg, calib, device: torch.device, finest_level: int = 0,
-                 compile: bool = False) -> None:
+                 compile: bool | str = False, static: bool = False) -> None:
         from dvlo.model import DVLO
         from dvlo.odometry import Odometry
 
         torch.manual_seed(0)
         self.name, self.device = name, device
-        self.odo = Odometry(DVLO(cfg), calib, device, finest_level, compile=compile)
+        self.odo = Odometry(DVLO(cfg).set_static_shapes(static), calib, device, finest_level, compile=compile)
         self.fusing = FuserClock(self.odo.model, device) if hasattr(self.odo.model, "local_fusers") else None
 
     def step(self, scan: np.ndarray, image: np.ndarray) -> float:
@@ -198,8 +199,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--quick", action="store_true", help="smoke run: 3 timed frames, 1 warm-up")
     ap.add_argument("--compile", action="store_true",
-                    help="add a row: the cluster network through torch.compile (Odometry(compile=True)); its "
-                         "compile time is reported and kept out of the timed frames by the warm-up")
+                    help="add rows: the cluster network with static shapes, eager and through torch.compile "
+                         "(Odometry(compile=True); on CUDA also with CUDA graphs); each row's first three frames "
+                         "(the compile) are reported and kept out of the timed frames")
     ap.add_argument("--json", type=Path, help="also write the rows here (timing.json-style, for scripts)")
     ap.add_argument("--config", choices=("paper", "small"), default="paper", help="model preset (default: paper)")
     ap.add_argument("--malloc", choices=("keep", "default"), default="keep",
@@ -234,16 +236,24 @@ def main(argv: list[str] | None = None) -> None:
         DvloRunner("DVLO cluster, exit at l1 (--finest-level 1)", PRESETS[args.config](local_fusion="cluster"),
                    drive.calib, device, finest_level=1),
     ]
-    compile_s = None
+    compile_s: dict[str, list[float]] = {}  # row -> seconds of each of its first three frames (the compile)
     if args.compile:
-        compiled = DvloRunner(f"DVLO cluster ({args.config}), compiled", PRESETS[args.config](local_fusion="cluster"),
-                              drive.calib, device, compile=True)
-        t0 = time.perf_counter()
-        for i in replay(3, len(scans)):  # compiles both stages (the first frame has no estimate)
-            compiled.step(scans[i], images[i])
-        compile_s = time.perf_counter() - t0
-        compiled.odo.reset()
-        runners.append(compiled)
+        rows = [("static shapes, eager", False), ("compiled", True)]
+        if device.type == "cuda":
+            rows.append(("compiled, CUDA graphs", "reduce-overhead"))
+        for label, how in rows:
+            r = DvloRunner(f"DVLO cluster ({args.config}), {label}", PRESETS[args.config](local_fusion="cluster"),
+                           drive.calib, device, compile=how, static=True)
+            if how:
+                print(f"compiling the row {r.name!r} (minutes on a CPU, less with inductor's cache in "
+                      f"{cache_dir()})", file=sys.stderr, flush=True)
+            compile_s[r.name] = []
+            for i in replay(3, len(scans)):  # compiles both stages (the first frame has no estimate)
+                t0 = time.perf_counter()
+                r.step(scans[i], images[i])
+                compile_s[r.name].append(time.perf_counter() - t0)
+            r.odo.reset()
+            runners.append(r)
     counters = cpu_counters()
     dvlo = time_interleaved(runners, scans, images, order, args.warmup)
     # KISS-ICP on its own afterwards, as it runs when deployed: between DVLO steps, whose working set is many times
@@ -266,8 +276,8 @@ def main(argv: list[str] | None = None) -> None:
           + f"; host steal during the timed frames: {format_steal(steal)}")
     if probe:
         print(probe)
-    if compile_s is not None:
-        print(f"torch.compile: the first three frames of the compiled row took {compile_s:.1f} s (the compile)")
+    for name, first in compile_s.items():
+        print(f"{name}: its first three frames took " + ", ".join(f"{t:.1f}" for t in first) + " s (the compile)")
     print()
     print("| method | median ms/frame | p90 ms/frame | × the first row (median of per-frame ratios) | "
           "median CPU ms/frame | Local Fusers ms/frame (CPU time; CUDA: events) | "
@@ -296,7 +306,9 @@ def main(argv: list[str] | None = None) -> None:
         rows = {name: {"median_ms": float(np.median(m.wall)), "p90_ms": float(np.percentile(m.wall, 90)),
                        "median_cpu_ms": float(np.median(m.cpu)), "peak_rss_mib": m.rss,
                        "peak_gpu_mib": None if np.isnan(m.gpu) else m.gpu,
-                       "gflop": gflop.get(name)} for name, m in {**dvlo, **kiss}.items()}
+                       "gflop": gflop.get(name),
+                       "floor_ms": 1000.0 * gflop[name] / probe.many if probe and name in gflop else None}
+                for name, m in {**dvlo, **kiss}.items()}
         result = {"device": str(device), "device_name": torch.cuda.get_device_name(device) if device.type == "cuda"
                   else cpu_name(), "threads": torch.get_num_threads(), "torch": torch.__version__,
                   "config": args.config, "frames": args.frames, "warmup": args.warmup, "compile_s": compile_s,

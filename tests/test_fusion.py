@@ -202,7 +202,17 @@ def test_group_centres_is_dynamic():
     g = group_centres(torch.tensor([3, 0, 3, 3, 1, 0]), num_groups=5)
     assert g.table.shape == (5, 3)  # K is the largest count in this batch, no cap
     assert g.valid.sum(1).tolist() == [2, 1, 0, 3, 0]
-    assert torch.equal(g.table[g.group, g.slot], torch.arange(6))
+    assert torch.equal(g.table.flatten()[g.cell], torch.arange(6))
+
+
+def test_group_centres_static_leaves_non_members_out_and_buckets_k():
+    # ids >= num_groups are non-members (static shapes: the non-fusable pixels); K rounds up to a power of two >= 8
+    g = group_centres(torch.tensor([3, 5, 0, 3, 9, 3, 1, 0]), num_groups=5, bucket=True)
+    assert g.table.shape == (5, 8)
+    assert g.valid.sum(1).tolist() == [2, 1, 0, 3, 0]
+    members = torch.tensor([0, 2, 3, 5, 6, 7])
+    assert torch.equal(g.table.flatten()[g.cell[members]], members)
+    assert set(g.table[g.valid].tolist()) == set(members.tolist())  # non-members hold no slot
 
 
 # ---------------------------------------------------------------------------------- gradients, every variant

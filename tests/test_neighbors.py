@@ -157,11 +157,11 @@ def test_random_k_eval_is_deterministic_and_train_is_random():
 @pytest.mark.parametrize("k", [3, 40])
 def test_random_k_eval_takes_the_first_eligible_slots_of_one_fixed_order(k):
     """Eval mode: every centre takes, in order, the first K eligible slots of the same seeded slot order."""
-    from dvlo.model.neighbors import _slot_order_cached
+    from dvlo.model.neighbors import _slot_order
 
     xyz, valid, ctr, table, win = _candidates(2, 8, 14, (3, 7), (2, 2), 2.5, seed=3)
     idx, ok = select_random_k(win, k, training=False, seed=7)
-    order = _slot_order_cached(table.shape[0], 7, "cpu").tolist()
+    order = _slot_order(table.shape[0], 7, "cpu").tolist()
     assert sorted(order) == list(range(table.shape[0]))
     for b in range(2):
         for l in range(table.shape[1]):

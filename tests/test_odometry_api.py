@@ -157,22 +157,6 @@ def test_training_after_streaming_on_the_same_shapes(frames):
     assert all(p.grad is not None for p in model.parameters())
 
 
-@pytest.mark.slow  # graph capture alone took 3.5 CPU-minutes (6 min wall on a busy 2-core host)
-def test_compiled_step_gives_the_eager_poses(frames, small_ckpt):
-    """`Odometry(compile=...)`: the stages traced by torch.compile's graph capture (dynamic shapes: three frames of
-    three sizes, no recompile) give the eager poses. The "eager" backend runs the captured graphs as they are, so the
-    test checks our side (tracing, guards, dynamic shapes) in seconds; inductor's code generation is torch's."""
-    from dvlo.odometry import Odometry
-
-    calib, fr = frames
-    torch._dynamo.reset()
-    eager = Odometry.from_checkpoint(small_ckpt, calib=calib)
-    traced = Odometry.from_checkpoint(small_ckpt, calib=calib, compile="eager")
-    for scan, image in fr:
-        np.testing.assert_allclose(traced.step(scan, image), eager.step(scan, image), atol=1e-5)
-    assert traced._encode is not traced.model.encode  # the compiled stages ran, not the model's own methods
-
-
 def test_a_dropped_scan_gets_the_previous_motion_and_the_next_frame_the_last_good_one(frames, small_ckpt):
     from dvlo import Odometry
 

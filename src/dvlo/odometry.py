@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from dvlo.checkpoint import load_checkpoint
+from dvlo.compiled import compile_static
 from dvlo.data.calib import Calib, read_calib
 from dvlo.data.dropouts import DropoutDetector, returns
 from dvlo.direct_alignment import AlignFrame, AlignmentConfig, DirectAligner
@@ -62,14 +63,18 @@ class Odometry:
         self._prev_pose = np.eye(4)  # the pose of the frame `_prev` encodes (a dropped frame is not one)
         self._dropouts = DropoutDetector()
         self.dropped_frames: list[int] = []  # frames given the previous motion
-        # torch.compile of the two stages (True: inductor; a string names another torch.compile backend), off by
-        # default: on the 2-core CPU it was no faster than eager (docs/performance-log.md). dynamic=True: the scan
-        # size and the valid-centre counts change every frame, which with static shapes recompiles every frame.
+        # torch.compile of the two stages, off by default: on the 2-core CPU it was no faster than eager
+        # (docs/performance-log.md). True: inductor; "reduce-overhead": inductor and CUDA graphs (on a GPU); any other
+        # string names a torch.compile backend. Compiled, the network runs with static shapes
+        # (`DVLO.set_static_shapes`), so that a new scan does not recompile it.
         self._encode, self._estimate = model.encode, model.estimate
+        self._graphed = compile == "reduce-overhead"
         if compile:
-            backend = "inductor" if compile is True else compile
-            self._encode = torch.compile(model.encode, dynamic=True, backend=backend)
-            self._estimate = torch.compile(model.estimate, dynamic=True, backend=backend)
+            backend, mode = ("inductor", "reduce-overhead") if self._graphed else (
+                "inductor" if compile is True else compile, None)
+            model.set_static_shapes(True).build_tables(self.device)
+            self._encode = compile_static(model.encode, backend, mode)
+            self._estimate = compile_static(model.estimate, backend, mode)
 
     @classmethod
     def from_checkpoint(
@@ -114,7 +119,11 @@ class Odometry:
         with torch.inference_mode(), denormals_flushed():  # a trained network's denormals: see dvlo.machine
             batch = batch_frames([scan], None if image is None else [image], self.calib, self.config,
                                  device=self.device)
-            feat = self._encode(batch)
+            if self._graphed:  # a CUDA graph's outputs are overwritten by its next replay, so keep copies
+                torch.compiler.cudagraph_mark_step_begin()
+                feat = [PointLevel(l.xyz.clone(), l.valid.clone(), l.feat.clone()) for l in self._encode(batch)]
+            else:
+                feat = self._encode(batch)
             T = None  # frame i -> frame i−1
             if self._prev is not None:
                 T = self._estimate(feat, self._prev, self.finest_level).matrix[0].double().cpu().numpy()

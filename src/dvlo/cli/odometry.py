@@ -98,6 +98,11 @@ def odometry_cmd(
     odo = make_odometry(method, seq.calib, checkpoint, device, finest_level, align, alignment, compile_step)
     if method == "dvlo":
         note_cropped_images([seq], odo.config)
+        if compile_step:
+            from dvlo.compiled import cache_dir
+
+            typer.echo(f"compiling the network (torch.compile, static shapes) in its first frames: minutes on a CPU, "
+                       f"less once inductor's cache in {cache_dir()} holds it", err=True)
     run = run_sequence(seq, odo, method, device, frames, strict=strict, deskew=deskew)  # run
     path = write_run(run, out)  # write poses
     timing = run.timing()

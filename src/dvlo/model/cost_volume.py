@@ -80,6 +80,9 @@ class AttentiveCostVolume(nn.Module):
         knn_max_dist: float | None = None,  # stage 1: no f2 neighbour farther than this (m); None = no cap
     ):
         super().__init__()
+        # True: every centre is computed in eval too (no valid-centre compaction), so that no shape depends on the
+        # data; set through `DVLO.set_static_shapes`
+        self.static_shapes = False
         if attn_mlp[-1] != mlp[-1]:
             raise ValueError(f"attention width {attn_mlp[-1]} must equal the cost width {mlp[-1]} (per-channel w)")
         self.window, self.k, self.seed, self.knn_max_dist = window, k, seed, knn_max_dist
@@ -99,7 +102,7 @@ class AttentiveCostVolume(nn.Module):
         p1 = f1.xyz.reshape(B, 3, L)  # [B, 3, L]
         v1 = f1.valid.reshape(B, L)
         # In eval only f1's valid centres are computed (exact: the others get a zero embedding either way).
-        centres = Centres(v1, compact=not self.training)
+        centres = Centres(v1, compact=not (self.training or self.static_shapes))
         p = centres.take(p1)[0].t()  # [M, 3] centre points
         f1_p = centres.take(f1.feat.reshape(B, C1, L))[0].t()  # [M, C1]
         M = p.shape[0]

@@ -84,6 +84,11 @@ class RefineLevel(nn.Module):
         return q, t, PointLevel(warped.xyz, warped.valid, embedding), mask
 
 
+# The range image is built from a scan of any size N, so torch.compile would recompile it for every scan; it runs
+# eagerly, and compiled code starts at the grid, whose shape the config fixes.
+_range_image = torch.compiler.disable(range_image_inputs)
+
+
 class DVLO(nn.Module):
     """Deep visual-LiDAR odometry with local-to-global fusion. Never mutates its (frozen) config."""
 
@@ -122,7 +127,7 @@ class DVLO(nn.Module):
     def encode(self, frame: FrameBatch) -> list[PointLevel]:
         """One frame -> its globally fused point features F_G at l0..l3 (spec §1-§5)."""
         cfg = self.config
-        grid = range_image_inputs(frame, cfg)  # range image + (u', v') and fusion mask per pixel (§1)
+        grid = _range_image(frame, cfg)  # range image + (u', v') and fusion mask per pixel (§1)
         image_feats = self.image_branch(frame.image) if self.fused else None  # 4 × [B, C_l, H_I, W_I] (§3)
         levels: list[PointLevel] = []
         xyz, valid, feat = grid.xyz, grid.valid, None
@@ -179,6 +184,38 @@ class DVLO(nn.Module):
     def compute_loss(self, out: PoseOutput, T_gt: Tensor) -> tuple[Tensor, dict[str, float]]:
         """Multi-level loss (§7) against T_gt `[B, 4, 4]` (frame i -> i−1, LiDAR frame)."""
         return self.loss(out.quats, out.trans, T_gt)
+
+    def set_static_shapes(self, on: bool = True) -> "DVLO":
+        """Static shapes (for torch.compile and CUDA graphs): every tensor's shape after the range image is fixed by
+        the config and the batch, except the Local Fuser's per-region table, whose K is rounded up to a power of two.
+
+        The same numbers as the default path, which in eval computes only the valid centres of the cost volumes
+        and set upconvs and only the fusable pixels of the Local Fuser: fewer rows, faster in eager, but a shape
+        per frame. The scan's own size (N points) is handled before: the range image stage is never compiled.
+        """
+        for m in self.modules():
+            if hasattr(m, "static_shapes"):
+                m.static_shapes = on
+        return self
+
+    @torch.no_grad()
+    def build_tables(self, device: torch.device | str = "cpu") -> None:
+        """Run the network once, eagerly, on a pair of empty frames, so that its constant neighbour tables
+        (`dvlo.model.neighbors`) exist before torch.compile traces it: compiled code then reads them as constants
+        instead of building them. They depend only on the grids, not on the frames."""
+        cfg, was_training = self.config, self.training
+        Hp, Wp = cfg.image_hw
+        empty = FrameBatch(
+            points=torch.zeros(1, 1, 3, device=device), valid=torch.zeros(1, 1, dtype=torch.bool, device=device),
+            image=torch.zeros(1, 3, Hp, Wp, device=device) if self.fused else None,
+            image_hw=torch.tensor([[Hp, Wp]], dtype=torch.float32, device=device),
+            P2=torch.eye(3, 4, device=device)[None], Tr=torch.eye(4, device=device)[None],
+        )
+        try:
+            f = self.eval().encode(empty)
+            self.estimate(f, f)
+        finally:
+            self.train(was_training)
 
     def param_groups(self, weight_decay: float) -> list[dict]:
         """Adam parameter groups: k_x, k_q out of weight decay unless `decay_loss_weights` (§7)."""

@@ -110,50 +110,87 @@ class RegionPartition:
 class CentreGroups(NamedTuple):
     """Centres sorted into (batch, region) groups and padded to the largest group of this batch (no fixed caps)."""
 
-    table: Tensor  # [G, K] long: index of the centre in each slot (into the N fusable points), N for a dummy slot
+    table: Tensor  # [G, K] long: index of the centre in each slot (into the N centres), N for a dummy slot
     valid: Tensor  # [G, K] bool: slot holds a real centre
-    group: Tensor  # [N] long: group (b·R + r) of each centre
-    slot: Tensor  # [N] long: slot of each centre inside its group
+    cell: Tensor  # [N] long: flat slot group·K + slot of each centre in the table, 0 for a non-member
 
 
-def group_centres(group: Tensor, num_groups: int) -> CentreGroups:
-    """Sort N centres by group id and lay them out as a padded [G, K] table, K = the largest count (dynamic)."""
+def group_centres(group: Tensor, num_groups: int, bucket: bool = False) -> CentreGroups:
+    """Sort N centres by group id and lay them out as a padded [G, K] table, K = the largest count (dynamic).
+
+    A group id of `num_groups` or more marks a non-member (with static shapes every grid pixel is a candidate
+    centre, and the non-fusable ones are left out this way). `bucket` rounds K up to a power of two (at least 8), so
+    that compiled code sees a handful of table shapes instead of one per frame; the extra slots are dummies, which
+    change no result.
+    """
     n = group.numel()
-    counts = torch.bincount(group, minlength=num_groups)  # [G]
-    k = max(int(counts.max()) if n > 0 else 0, 1)  # one host sync; K >= 1 keeps empty batches well-shaped
+    group = group.clamp_max(num_groups)  # [N]: every non-member in one spare group
+    # (index_add, not bincount, whose output size depends on the data and would break a compiled graph)
+    counts = group.new_zeros(num_groups + 1).index_add_(0, group, torch.ones_like(group))  # [G + 1]
+    k = _table_width(counts[:num_groups], bucket)
     order = torch.argsort(group, stable=True)  # [N]
-    starts = torch.cumsum(counts, 0) - counts  # [G] first sorted position of each group
+    starts = torch.cumsum(counts, 0) - counts  # [G + 1] first sorted position of each group
     slot = torch.empty_like(group)
     slot[order] = torch.arange(n, device=group.device) - starts[group[order]]
-    table = torch.full((num_groups, k), n, dtype=torch.long, device=group.device)
-    table[group, slot] = torch.arange(n, device=group.device)
-    return CentreGroups(table, table < n, group, slot)
+    member = group < num_groups
+    cell = torch.where(member, group * k + slot, num_groups * k)  # [N]: non-members all write the one spare cell
+    table = torch.full((num_groups * k + 1,), n, dtype=torch.long, device=group.device)
+    table = table.index_put_((cell,), torch.arange(n, device=group.device))[:-1].view(num_groups, k)
+    return CentreGroups(table, table < n, torch.where(member, cell, 0))
+
+
+@torch.compiler.disable  # the one shape that the data decides: compiled code breaks its graph here, knowingly
+def _table_width(counts: Tensor, bucket: bool) -> int:
+    k = max(int(counts.max()) if counts.numel() else 0, 1)  # one host sync; K >= 1 keeps empty batches shaped
+    return max(8, 1 << (k - 1).bit_length()) if bucket else k
 
 
 class _Centres(NamedTuple):
-    b: Tensor  # [N] batch index of each fusable LiDAR-grid pixel (row-major order of the mask)
+    b: Tensor  # [N] batch index of each centre (row-major order of the LiDAR grid)
     h: Tensor  # [N] its row on the LiDAR grid
     w: Tensor  # [N] its column
     groups: CentreGroups
     part: RegionPartition
+    fusable: Tensor | None  # [B, H_l, W_l] with static shapes (every pixel a centre, N = B·H_l·W_l); None: N fusable
 
 
 def _locate_centres(
-    img_feat: Tensor, uv: Tensor, fusable: Tensor, input_hw: tuple[int, int], fold: tuple[int, int]
+    img_feat: Tensor, uv: Tensor, fusable: Tensor, input_hw: tuple[int, int], fold: tuple[int, int], static: bool
 ) -> _Centres:
-    """Fusable points become cluster centres (spec §4 step 2), grouped by the region their (u', v') falls in."""
+    """Fusable points become cluster centres (spec §4 step 2), grouped by the region their (u', v') falls in.
+
+    `static`: every LiDAR-grid pixel is a centre and the non-fusable ones belong to no group, so that no shape but
+    the table's (bucketed) K depends on the data; otherwise only the fusable pixels are (fewer, faster in eager).
+    """
     bsz, _, hi, wi = img_feat.shape
     part = RegionPartition(hi, wi, fold)
-    b, h, w = fusable.nonzero(as_tuple=True)  # [N] each
+    if static:
+        b, h, w = (i.flatten() for i in torch.meshgrid(*(torch.arange(n, device=fusable.device)
+                                                          for n in fusable.shape), indexing="ij"))  # [N] each
+    else:
+        b, h, w = fusable.nonzero(as_tuple=True)  # [N] each
     xy = feature_coords(uv[b, h, w], input_hw, (hi, wi))  # [N, 2]
-    groups = group_centres(b * part.num_regions + part.region_of(xy), bsz * part.num_regions)
-    return _Centres(b, h, w, groups, part)
+    group = b * part.num_regions + part.region_of(xy)  # [N]
+    if static:
+        group = torch.where(fusable.flatten(), group, bsz * part.num_regions)  # non-fusable: no group
+    groups = group_centres(group, bsz * part.num_regions, bucket=static)
+    return _Centres(b, h, w, groups, part, fusable if static else None)
+
+
+def _at_centres(grid_map: Tensor, centres: _Centres) -> Tensor:
+    """A LiDAR-grid map [B, C, H_l, W_l] read at the N centres -> [N, C]."""
+    x = grid_map.permute(0, 2, 3, 1)  # [B, H_l, W_l, C]
+    return x.reshape(-1, x.shape[3]) if centres.fusable is not None else x[centres.b, centres.h, centres.w]
 
 
 def _place(values: Tensor, centres: _Centres, like: Tensor, grid_hw: tuple[int, int]) -> Tensor:
     """Per-centre features [N, C] -> LiDAR-grid map [B, C, H_l, W_l], zeros elsewhere (spec §4 step 6)."""
-    out = values.new_zeros(like.shape[0], grid_hw[0], grid_hw[1], values.shape[1])  # [B, H_l, W_l, C]
-    out = out.index_put((centres.b, centres.h, centres.w), values)
+    if centres.fusable is not None:  # static: the N centres are the grid's pixels, in order
+        out = values.view(like.shape[0], grid_hw[0], grid_hw[1], values.shape[1])  # [B, H_l, W_l, C]
+        out = torch.where(centres.fusable[..., None], out, 0.0)
+    else:
+        out = values.new_zeros(like.shape[0], grid_hw[0], grid_hw[1], values.shape[1])  # [B, H_l, W_l, C]
+        out = out.index_put((centres.b, centres.h, centres.w), values)
     return out.permute(0, 3, 1, 2).contiguous()  # [B, C, H_l, W_l]
 
 
@@ -179,13 +216,14 @@ class ClusterLocalFuser(nn.Module):
         self.alpha = nn.Parameter(torch.tensor(1.0))  # similarity scale, eq. 3 (init 1, spec §4 step 5)
         self.beta = nn.Parameter(torch.tensor(0.0))  # similarity shift, eq. 3 (init 0)
         self.proj = nn.Linear(channels, channels)  # final 1×1 projection (spec §4 step 5)
+        self.static_shapes = False  # see `_locate_centres`; set through `DVLO.set_static_shapes`
 
     def _assign(self, img_feat: Tensor, uv: Tensor, fusable: Tensor, input_hw: tuple[int, int]) -> _Assignment:
         c = self.channels
         uv = _safe_uv(uv, fusable)
         w_fv, b_fv = self.fv.weight.flatten(1), self.fv.bias  # [2C, C], [2C]
-        centres = _locate_centres(img_feat, uv, fusable, input_hw, self.regions)
-        f_img = sample_at_grid(img_feat, uv, input_hw).permute(0, 2, 3, 1)[centres.b, centres.h, centres.w]  # [N, C]
+        centres = _locate_centres(img_feat, uv, fusable, input_hw, self.regions, self.static_shapes)
+        f_img = _at_centres(sample_at_grid(img_feat, uv, input_hw), centres)  # [N, C]
         # F_c is sampled first and projected after: bilinear weights sum to 1, so this equals sampling the projected
         # map, and only the N centres are projected.
         f_c, v_c = F.linear(f_img, w_fv, b_fv).split(c, dim=1)  # [N, C] each
@@ -251,13 +289,14 @@ class AttentionLocalFuser(nn.Module):
         self.v = nn.Conv2d(channels, channels, kernel_size=1)
         self.out = nn.Linear(channels, channels)
         self.proj = nn.Linear(channels, channels)
+        self.static_shapes = False  # see `_locate_centres`; set through `DVLO.set_static_shapes`
 
     def forward(self, img_feat: Tensor, uv: Tensor, fusable: Tensor, input_hw: tuple[int, int]) -> Tensor:
         c, nh = self.channels, self.heads
         uv = _safe_uv(uv, fusable)
-        centres = _locate_centres(img_feat, uv, fusable, input_hw, self.regions)
+        centres = _locate_centres(img_feat, uv, fusable, input_hw, self.regions, self.static_shapes)
         groups = centres.groups
-        f_c = sample_at_grid(img_feat, uv, input_hw).permute(0, 2, 3, 1)[centres.b, centres.h, centres.w]  # [N, C]
+        f_c = _at_centres(sample_at_grid(img_feat, uv, input_hw), centres)  # [N, C]
         q = torch.cat((self.q(f_c), f_c.new_zeros(1, c)))[groups.table]  # [G, K, C] (dummy queries are zeros)
         x = img_feat.permute(0, 2, 3, 1)  # [B, H_I, W_I, C] channels-last view: the 1×1 convs as matrices
         k = centres.part.split(F.linear(x, self.k.weight.flatten(1)))  # [G, P, C]
@@ -270,7 +309,7 @@ class AttentionLocalFuser(nn.Module):
         # Regions made only of fold padding hold no centre; letting them attend to their padding keeps softmax finite.
         keys = real | ~real.any(dim=1, keepdim=True)  # [G, P]
         o = F.scaled_dot_product_attention(q, k, v, attn_mask=keys[:, None, None, :])  # [G, nh, K, hd]
-        o = o.transpose(1, 2).reshape(g, kk, c)[groups.group, groups.slot]  # [N, C] back to the centres
+        o = o.transpose(1, 2).reshape(g * kk, c)[groups.cell]  # [N, C] back to the centres (non-members: anything)
         return _place(self.proj(f_c + self.out(o)), centres, img_feat, fusable.shape[1:])
 
 

@@ -31,8 +31,8 @@ and keeps the gather.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from functools import lru_cache
 from typing import NamedTuple
 
 import torch
@@ -61,19 +61,21 @@ class WindowTable(NamedTuple):
     upsample: bool
 
 
-@lru_cache(maxsize=256)
-def _window_table_cached(
-    src_hw: tuple[int, int],
-    out_hw: tuple[int, int],
-    window: tuple[int, int],
-    stride: tuple[int, int],
-    upsample: bool,
-    device: str,
-) -> WindowTable:
-    # Built outside inference mode even when first asked for inside it (the streaming API): a cached inference
-    # tensor could not be saved for backward when the same shapes are later used in training.
-    with torch.inference_mode(False):
-        return _build_table(src_hw, out_hw, window, stride, upsample, device)
+# The architecture's constant tables (window tables, slot orders), by their arguments and device. A plain dict, not
+# an lru_cache: torch.compile reads the tensors of a filled dict as constants, where it would trace through an
+# lru_cache's builder on every call (and break its graph at the seeded generator); `DVLO.build_tables` fills it
+# eagerly before a compile.
+_TABLES: dict[tuple, object] = {}
+
+
+def _cached(key: tuple, build: Callable[[], object]):
+    table = _TABLES.get(key)
+    if table is None:
+        # Built outside inference mode even when first asked for inside it (the streaming API): a cached inference
+        # tensor could not be saved for backward when the same shapes are later used in training.
+        with torch.inference_mode(False):
+            table = _TABLES[key] = build()
+    return table
 
 
 def _build_table(src_hw, out_hw, window, stride, upsample, device) -> WindowTable:
@@ -109,17 +111,17 @@ def window_table(
     S = kh·kw (width clamped, see `effective_window`), L = H_out·W_out. Cached per shape and device: the table is
     a constant of the architecture, so the streaming path never rebuilds it.
     """
-    return _window_table_cached(
-        tuple(src_hw), tuple(out_hw), tuple(window), tuple(stride), bool(upsample), str(torch.device(device))
-    )
+    args = (tuple(src_hw), tuple(out_hw), tuple(window), tuple(stride), bool(upsample), str(torch.device(device)))
+    return _cached(("window", *args), lambda: _build_table(*args))
 
 
-@lru_cache(maxsize=256)
-def _slot_order_cached(slots: int, seed: int, device: str) -> Tensor:
+def _slot_order(slots: int, seed: int, device: str) -> Tensor:
     """The eval-mode order of window slots: descending seeded random keys, one order for every centre."""
-    g = torch.Generator().manual_seed(seed * 1_000_003 + slots)
-    with torch.inference_mode(False):  # cached: must stay usable outside inference mode (see window_table)
+    def build() -> Tensor:
+        g = torch.Generator().manual_seed(seed * 1_000_003 + slots)
         return torch.rand(slots, generator=g).argsort(descending=True).to(device)  # [S]
+
+    return _cached(("slots", slots, seed, device), build)
 
 
 @dataclass
@@ -247,7 +249,7 @@ def select_random_k(win: Window, k: int, training: bool, seed: int = 0) -> tuple
     B, S, L = win.ok.shape
     k = min(k, S)
     if not training:
-        return _first_k_in_order(win, k, _slot_order_cached(S, seed, str(win.ok.device)))
+        return _first_k_in_order(win, k, _slot_order(S, seed, str(win.ok.device)))
     key = torch.rand(B, S, L, device=win.ok.device)  # [B, S, L]
     score = torch.where(win.ok, key, torch.full_like(key, -1.0))  # [B, S, L]
     slot = score.topk(k, dim=1).indices  # [B, K, L]

@@ -123,7 +123,8 @@ class SharedMLP(nn.Module):
             return self.convs[i].weight.flatten(1), None  # [D, C]
         bn = self.norms[i]
         key = None
-        if not torch.is_grad_enabled():  # a pair with autograd history must not outlive its graph
+        # Not when compiling: the compiled graph folds the weights itself, and the cache's pointer key cannot be traced.
+        if not torch.is_grad_enabled() and not torch.compiler.is_compiling():  # no autograd history may outlive its graph
             try:
                 key = (bn.eps, *((t.data_ptr(), t._version) for t in
                                  (self.convs[i].weight, bn.weight, bn.bias, bn.running_mean, bn.running_var)))

@@ -41,6 +41,9 @@ class SetUpConv(nn.Module):
         seed: int = 0,
     ):
         super().__init__()
+        # True: every centre is computed in eval too (no valid-centre compaction), so that no shape depends on the
+        # data; set through `DVLO.set_static_shapes`
+        self.static_shapes = False
         self.stride, self.window, self.k, self.radius, self.seed = stride, window, k, radius, seed
         self.mlp = shared_mlp(3 + coarse_ch, mlp)  # on [Δxyz, coarse feature]
         self.mlp2 = shared_mlp(mlp[-1] + fine_ch, mlp2)  # on [pooled, dense f1 feature]
@@ -55,7 +58,7 @@ class SetUpConv(nn.Module):
         Hf, Wf = fine.xyz.shape[-2:]
         valid = fine.valid.reshape(B, Hf * Wf)  # [B, L]
         # In eval only the valid fine pixels are searched and computed (exact: the others carry zeros either way).
-        centres = Centres(valid, compact=not self.training)
+        centres = Centres(valid, compact=not (self.training or self.static_shapes))
         table = window_table((Hc, Wc), (Hf, Wf), self.window, self.stride, upsample=True, device=valid.device)
         win = upsample_candidates(coarse.xyz.reshape(B, 3, Hc * Wc), coarse.valid.reshape(B, Hc * Wc),
                                   fine.xyz.reshape(B, 3, Hf * Wf), table, self.radius, centres)

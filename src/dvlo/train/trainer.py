@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from dvlo.compiled import compile_static
 from dvlo.data.bag import is_bag, open_sequence
 from dvlo.data.pairs import OdometryPairs, PairSample
 from dvlo.errors import DvloInputError
@@ -157,10 +158,11 @@ class Trainer(EpochLoop):
             self.ddp = torch.nn.parallel.DistributedDataParallel(
                 self.model, device_ids=[self.dist.local_rank] if self.device.type == "cuda" else None)
         if cfg.compile:  # the weights stay self.model's: checkpoints and state dicts are the same as eager ones
-            # Static shapes: with dynamo's automatic dynamic shapes the Local Fuser's changing centre counts made
-            # inductor fail (ValueRangeError, torch 2.13.0); static, those graphs recompile up to dynamo's limit and
-            # then run eagerly.
-            self.ddp = torch.compile(self.ddp, dynamic=False)
+            # Static shapes (`DVLO.set_static_shapes`): the Local Fuser's centre count would otherwise change every
+            # batch, and with dynamo's automatic dynamic shapes that made inductor fail (ValueRangeError, torch
+            # 2.13.0); with it, a batch recompiles only when the Local Fuser's bucketed K first takes a new value.
+            self.model.set_static_shapes(True).build_tables(self.device)
+            self.ddp = compile_static(self.ddp)
         self.epoch, self.step_in_epoch, self.global_step = 0, 0, 0
         # Model selection score on the validation sequences: mean t_rel, or ATE where they are all under 100 m.
         self.best_score, self.best_metric = math.inf, None
