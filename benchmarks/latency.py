@@ -81,7 +81,9 @@ class DvloRunner:
         torch.manual_seed(0)
         self.name, self.device = name, device
         self.odo = Odometry(DVLO(cfg).set_static_shapes(static), calib, device, finest_level, compile=compile)
-        self.fusing = FuserClock(self.odo.model, device) if hasattr(self.odo.model, "local_fusers") else None
+        # (not on a compiled row: the clock's hooks would break its graphs at every Local Fuser)
+        timed = hasattr(self.odo.model, "local_fusers") and not compile
+        self.fusing = FuserClock(self.odo.model, device) if timed else None
 
     def step(self, scan: np.ndarray, image: np.ndarray) -> float:
         """One streaming step; the ms spent inside the Local Fusers (NaN: none). The caller times the step."""
