@@ -191,14 +191,17 @@ def latency_table() -> list[str]:
     folder = "latency"
     lat = read_json(RESULTS / folder / "latency.json")
     rows = [[name, fmt(r["median_ms"], 1), fmt(r["p90_ms"], 1), fmt(r["median_cpu_ms"], 1),
-             "-" if r["gflop"] is None else fmt(r["gflop"], 2), f"{r['peak_rss_mib']:.0f}"]
+             "-" if r["gflop"] is None else fmt(r["gflop"], 2), fmt(r.get("floor_ms"), 1), f"{r['peak_rss_mib']:.0f}"]
             for name, r in lat["rows"].items()]
     threads = lat["threads"]
     run = run_info(folder, f"{threads} thread{'s' * (threads != 1)}")
     intro = (f"Batch 1, {lat['config']} config, fresh weights (seed 0), {lat['frames']} timed frames after "
-             f"{lat['warmup']} warm-up, the DVLO rows interleaved frame by frame; on {lat['device']}:")
+             f"{lat['warmup']} warm-up, the DVLO rows interleaved frame by frame; on {lat['device']}. The floor is "
+             f"the row's matrix products and convolutions at the host's matmul rate:")
+    first = [f"{name}: {', '.join(f'{t:.1f}' for t in times)} s" for name, times in (lat["compile_s"] or {}).items()]
+    compiled = ["", "The first three frames of each added row (the compile): " + "; ".join(first) + "."] if first else []
     return [intro, ""] + table(["method", "median ms a frame", "p90 ms", "median CPU ms", "GFLOP a frame",
-                                "peak RSS MiB"], rows) + ["", source_line(folder, run)]
+                                "floor ms", "peak RSS MiB"], rows) + compiled + ["", source_line(folder, run)]
 
 
 def _benchmark_run() -> dict:

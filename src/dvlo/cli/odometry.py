@@ -58,8 +58,8 @@ def odometry_cmd(
     ),
     compile_step: bool = typer.Option(
         False, "--compile",
-        help="DVLO: run the network through torch.compile (minutes to compile; on a 2-core CPU no faster than "
-        "eager, docs/performance-log.md).",
+        help="DVLO: run the network through torch.compile with static shapes (minutes to compile the first time, "
+        "cached in ~/.cache/dvlo/inductor; on a 2-core CPU slower than eager, docs/performance-log.md).",
     ),
     deskew: bool = typer.Option(
         False, "--deskew",

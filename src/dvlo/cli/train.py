@@ -72,8 +72,9 @@ def train_cmd(
     workers: int = typer.Option(2, "--workers", min=0, help="DataLoader worker processes."),
     threads: int = typer.Option(None, "--threads", min=1, help="torch threads (default: torch's; 1 is fastest on 2 cores)."),
     seed: int = typer.Option(0, "--seed"),
-    compile_step: bool = typer.Option(False, "--compile", help="torch.compile the training step (minutes to "
-                                      "compile; 1.03x as fast on a 2-core CPU, see docs/performance-log.md)."),
+    compile_step: bool = typer.Option(False, "--compile", help="torch.compile the training step with static "
+                                      "shapes (minutes to compile the first time; on a 2-core CPU no faster, see "
+                                      "docs/performance-log.md)."),
     init: Path = typer.Option(None, "--init", help="Start from this checkpoint's weights (fresh optimiser and "
                               "schedule); its config must match --config."),
     max_steps: int = typer.Option(None, "--max-steps", min=1, help="Stop (with a checkpoint) after this many steps."),

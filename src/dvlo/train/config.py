@@ -51,8 +51,9 @@ class TrainConfig(BaseModel):
     # torch intra-op threads; None = torch's default. On a 2-core CPU with loader workers, 1 trains several times
     # faster than 2 (measured: 3.5 vs 0.2-0.5 pairs/s, small config, while another job ran).
     threads: int | None = None
-    # torch.compile the forward (and so the backward) of the training step. Off by default: on the 2-core CPU it
-    # took 9 minutes to compile and then ran 1.03x as fast (benchmarks/train_throughput.py, docs/performance-log.md).
+    # torch.compile the forward (and so the backward) of the training step, with static shapes. Off by default: on
+    # the 2-core CPU it took 10 minutes to compile and then ran 0.91-1.06x as fast (benchmarks/train_throughput.py,
+    # docs/performance-log.md).
     compile: bool = False
     seed: int = 0
     # Warm start: a dvlo checkpoint whose weights (not its optimiser or schedule) start this run; its config must
