@@ -199,7 +199,7 @@ def latency_table() -> list[str]:
              f"{lat['warmup']} warm-up, the DVLO rows interleaved frame by frame; on {lat['device']}. The floor is "
              f"the row's matrix products and convolutions at the host's matmul rate:")
     first = [f"{name}: {', '.join(f'{t:.1f}' for t in times)} s" for name, times in (lat["compile_s"] or {}).items()]
-    compiled = ["", "The first three frames of each added row (the compile): " + "; ".join(first) + "."] if first else []
+    compiled = ["", f"The first three frames of each added row (the compile): {'; '.join(first)}."] if first else []
     return [intro, ""] + table(["method", "median ms a frame", "p90 ms", "median CPU ms", "GFLOP a frame",
                                 "floor ms", "peak RSS MiB"], rows) + compiled + ["", source_line(folder, run)]
 

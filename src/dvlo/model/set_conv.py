@@ -123,8 +123,9 @@ class SharedMLP(nn.Module):
             return self.convs[i].weight.flatten(1), None  # [D, C]
         bn = self.norms[i]
         key = None
-        # Not when compiling: the compiled graph folds the weights itself, and the cache's pointer key cannot be traced.
-        if not torch.is_grad_enabled() and not torch.compiler.is_compiling():  # no autograd history may outlive its graph
+        # Only without autograd history (a cached pair must not outlive its graph), and not when compiling: the
+        # compiled graph folds the weights itself, and the cache's pointer key cannot be traced.
+        if not torch.is_grad_enabled() and not torch.compiler.is_compiling():
             try:
                 key = (bn.eps, *((t.data_ptr(), t._version) for t in
                                  (self.convs[i].weight, bn.weight, bn.bias, bn.running_mean, bn.running_var)))
