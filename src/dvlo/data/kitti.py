@@ -69,8 +69,12 @@ PLAUSIBLE_SHARE = 0.99
 
 def _plausible_share(points: np.ndarray) -> float:
     """Share of points `[N, ≥3]` whose x, y, z are each 0 or of a magnitude a scanner can measure."""
-    mag = np.abs(points[:, :3].astype(np.float64))  # [N, 3]
-    ok = (mag == 0) | ((mag > 1e-10) & (mag < 1e5))
+    mag = np.abs(points[:, :3])  # [N, 3] in the points' own dtype: a float64 copy took 2/3 of read_scan's time
+    if mag.dtype == np.float32:  # float32(1e-10) lies just above 1e-10, so ">=" it is exactly float64's "> 1e-10"
+        measurable = mag >= np.float32(1e-10)
+    else:
+        measurable = mag > 1e-10
+    ok = (mag == 0) | (measurable & (mag < 1e5))  # 1e5 is a float32: "<" is exact in either dtype
     return float(ok.all(axis=1).mean())
 
 
