@@ -80,6 +80,72 @@ def test_step_limit_on_an_epochs_last_step_still_validates_it(raw_root, tmp_path
     assert sorted(_losses(tmp_path / "c")) == [1, 2, 3, 4]
 
 
+def _val_rows(run_dir):
+    with open(run_dir / "log.csv") as f:
+        return [r for r in csv.DictReader(f) if r["val_rpe_t"]]
+
+
+def test_best_is_chosen_by_the_pooled_rpe_and_epochs_are_kept(raw_root, tmp_path, run_cli, one_thread):
+    from dvlo.checkpoint import read_checkpoint
+    from dvlo.train.state import load_state, save_state
+
+    run = tmp_path / "s"
+    _train(run_cli, raw_root, run, "--max-steps", "2", "--keep-epochs", "--epochs", "3")
+    # An older run's state: best.pt chosen by ATE, with a score nothing beats. Resumed, the run must start the
+    # selection again by RPE (an ATE in m and an RPE score are not comparable), and say so.
+    state = load_state(run / "state.pt")
+    save_state(run / "state.pt", {**state, "best_metric": "val_ate", "best_score": -1.0})
+    first = read_checkpoint(run / "best.pt")["extra"]
+    r = _train(run_cli, raw_root, run, "--resume", "--epochs", "3")
+    assert "best.pt was chosen by val_ate" in r.err and "selects by rpe" in r.err
+    rows = _val_rows(run)
+    assert [int(x["step"]) for x in rows] == [2, 4, 6]
+    scores = {int(x["step"]): float(x["val_rpe_t"]) + float(x["val_rpe_r"]) for x in rows}
+    for epoch, row in enumerate(rows, 1):  # every validated epoch kept, with its validation
+        extra = read_checkpoint(run / "epochs" / f"epoch-{epoch:03d}.pt")["extra"]
+        assert extra["global_step"] == int(row["step"])
+        assert extra["val_rpe"] == pytest.approx(scores[extra["global_step"]])
+    best = read_checkpoint(run / "best.pt")["extra"]
+    assert first["global_step"] == 2 and "val_rpe" in first
+    assert best["global_step"] == min((4, 6), key=scores.get)
+    assert best["val_rpe"] == pytest.approx(scores[best["global_step"]])
+
+
+def test_selection_score():
+    from dvlo.train.config import TrainConfig
+    from dvlo.train.trainer import selection_score
+
+    val = {"val_t_rel": None, "val_ate": 2.0, "val_rpe_t": 0.1, "val_rpe_r": 0.3}
+    assert selection_score(val, TrainConfig(data="x"), None) == ("val_rpe", pytest.approx(0.4))
+    assert selection_score(val, TrainConfig(data="x", select_m_per_deg=2.0), None)[1] == pytest.approx(0.7)
+    t_rel = TrainConfig(data="x", select_by="t_rel")
+    assert selection_score(val, t_rel, None) == ("val_ate", 2.0)  # every drive too short for t_rel
+    assert selection_score({**val, "val_t_rel": 5.0}, t_rel, None) == ("val_t_rel", 5.0)
+    assert selection_score({**val, "val_t_rel": 5.0}, t_rel, "val_ate") == ("val_ate", 2.0)  # never t_rel vs ATE
+
+
+def test_a_compiled_run_validates_with_the_default_path(raw_root, tmp_path, monkeypatch, one_thread):
+    import dvlo.train.trainer as trainer_module
+    from dvlo.train.config import TrainConfig
+
+    monkeypatch.setattr(trainer_module, "compile_static", lambda fn: fn)  # the flags matter here, not inductor
+    seen = []
+
+    def stream(model, seqs, device):
+        seen.append({m.static_shapes for m in model.modules() if hasattr(m, "static_shapes")})
+        return {"01": (seqs[0].poses, seqs[0].poses)}
+
+    monkeypatch.setattr(trainer_module, "stream_sequences", stream)
+    cfg = TrainConfig(data=str(raw_root), train=["00"], val=["01"], model="small", batch_size=2, workers=0,
+                      compile=True)
+    trainer = trainer_module.Trainer(cfg, tmp_path / "c", progress=False)
+    statics = [m for m in trainer.model.modules() if hasattr(m, "static_shapes")]
+    assert len(statics) > 5 and all(m.static_shapes for m in statics)
+    trainer.validate()
+    assert seen == [{False}]
+    assert all(m.static_shapes for m in statics)  # training goes on with static shapes
+
+
 def test_init_starts_from_a_checkpoints_weights(raw_root, tmp_path, run_cli, one_thread):
     from dvlo.checkpoint import read_checkpoint
     from dvlo.model import DVLO

@@ -81,6 +81,11 @@ def train_cmd(
     max_minutes: float = typer.Option(None, "--max-minutes", callback=positive_finite,
                                       help="Stop (with a checkpoint) after this long."),
     checkpoint_every: int = typer.Option(None, "--checkpoint-every", min=1, help="Also save every N steps."),
+    select_by: str = typer.Option("rpe", "--select-by", help="rpe: choose best.pt by the per-frame RPE pooled "
+                                  "over every validation frame pair (m + 1 m/deg x deg); t_rel: by the devkit's "
+                                  "mean t_rel."),
+    keep_epochs: bool = typer.Option(False, "--keep-epochs", help="Also keep each validated epoch's weights as "
+                                     "epochs/epoch-NNN.pt (with --resume: from now on)."),
     log_every: int = typer.Option(10, "--log-every", min=1, help="Log (CSV, TensorBoard) every N steps."),
     no_augment: bool = typer.Option(False, "--no-augment", help="Turn off the paper's rigid augmentation."),
     augment_prob: float = typer.Option(1.0, "--augment-prob", min=0.0, max=1.0,
@@ -106,6 +111,8 @@ def train_cmd(
     from dvlo.train.config import MatchLossConfig, OptimConfig, TrainConfig
     from dvlo.train.trainer import Trainer
 
+    if select_by not in ("rpe", "t_rel"):
+        raise DvloInputError(None, f"--select-by must be rpe or t_rel, not {select_by!r}")
     if resume:
         saved = out / "config.json"
         if not saved.is_file():
@@ -118,7 +125,8 @@ def train_cmd(
             data=str(data), train=parse_sequences(train), val=parse_sequences(val, "--val"), model=config, epochs=epochs,
             batch_size=batch_size, workers=workers, threads=threads, seed=seed, compile=compile_step,
             init=None if init is None else str(init), max_steps=max_steps, max_minutes=max_minutes,
-            checkpoint_every_steps=checkpoint_every, log_every_steps=log_every,
+            checkpoint_every_steps=checkpoint_every, log_every_steps=log_every, select_by=select_by,
+            keep_epoch_checkpoints=keep_epochs,
             augment=AugmentConfig(enabled=not no_augment, probability=augment_prob),
             pairing=PairingConfig(max_gap=max_gap, reverse_probability=reverse_prob),
             optim=OptimConfig(lr=lr, lr_step_epochs=lr_step_epochs), match=MatchLossConfig(weight=match_weight),
@@ -128,7 +136,8 @@ def train_cmd(
     if resume:  # a resumed run may get a new time or step budget, and its data may have moved
         cfg = cfg.model_copy(update={"max_steps": max_steps, "max_minutes": max_minutes,
                                      "threads": threads if threads is not None else cfg.threads,
-                                     "data": str(data) if data is not None else cfg.data})
+                                     "data": str(data) if data is not None else cfg.data,
+                                     "keep_epoch_checkpoints": keep_epochs or cfg.keep_epoch_checkpoints})
     writable_dir(out)
     trainer = Trainer(cfg, out, resume=resume, device=device)
     if trainer.dist.is_main:

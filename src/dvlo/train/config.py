@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -73,6 +73,14 @@ class TrainConfig(BaseModel):
     max_minutes: float | None = None  # stop cleanly, with a checkpoint, after this much wall time
     checkpoint_every_steps: int | None = None  # also save mid-epoch, so a killed run resumes near where it was
     val_every_epochs: int = 1
+    # How best.pt is chosen on the validation sequences. "rpe": the per-frame RPE pooled over every validation frame
+    # pair, translation (m) + select_m_per_deg × rotation (°), thousands of pairs, so it moves little between
+    # epochs for no reason. "t_rel": the devkit's mean t_rel (ATE where every drive is under 100 m), the rule before
+    # 2026-12-18, which swung by points between epochs of one run on 150-frame drives (#29).
+    select_by: Literal["rpe", "t_rel"] = "rpe"
+    # 1 m a frame per ° a frame weighs the two about equally at today's errors (about 0.1 m and 0.1° a frame)
+    select_m_per_deg: float = Field(1.0, ge=0.0)
+    keep_epoch_checkpoints: bool = False  # also keep each validated epoch's weights as epochs/epoch-NNN.pt
     log_every_steps: int = 10
 
 

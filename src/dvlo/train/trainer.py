@@ -6,7 +6,9 @@ Run folder:
     runs/NAME/config.json   TrainConfig + DVLOConfig as used
     runs/NAME/state.pt      everything to resume (overwritten; small enough to commit)
     runs/NAME/last.pt       deployable checkpoint of the newest weights (dvlo.checkpoint format)
-    runs/NAME/best.pt       ... of the epoch with the best validation t_rel (never chosen on test sequences)
+    runs/NAME/best.pt       ... of the epoch with the best validation score (`selection_score`; never chosen on
+                            test sequences)
+    runs/NAME/epochs/       epoch-NNN.pt, each validated epoch's weights (with --keep-epochs)
     runs/NAME/log.csv, runs/NAME/tb/   every loss term, k_x, k_q, learning rate, validation t_rel / r_rel
 """
 
@@ -14,12 +16,14 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import Tensor
+from tqdm import tqdm
 
 from dvlo.compiled import compile_static
 from dvlo.data.bag import is_bag, open_sequence
@@ -116,6 +120,20 @@ def validation_fields(metrics: dict) -> dict[str, float | None]:
             "val_rpe_t": pooled["rpe_trans_mean"], "val_rpe_r": pooled["rpe_rot_mean"]}
 
 
+def selection_score(val: dict[str, float | None], cfg: TrainConfig, previous: str | None) -> tuple[str, float | None]:
+    """A validation's log fields -> (the metric's name, its score; lower is better) for choosing best.pt.
+
+    `previous`: the metric the run's best.pt was chosen by, if any. Under "t_rel", a run whose drives were once
+    all too short for t_rel keeps comparing ATEs, and the other way round: a t_rel is never compared with an ATE.
+    """
+    if cfg.select_by == "rpe":
+        return "val_rpe", val["val_rpe_t"] + cfg.select_m_per_deg * val["val_rpe_r"]
+    metric = "val_t_rel" if val["val_t_rel"] is not None else "val_ate"
+    if previous in ("val_t_rel", "val_ate"):
+        metric = previous
+    return metric, val[metric]
+
+
 class Trainer(EpochLoop):
     def __init__(self, cfg: TrainConfig, run_dir: str | Path, resume: bool = False, device: str = "cpu",
                  progress: bool = True):
@@ -164,7 +182,7 @@ class Trainer(EpochLoop):
             self.model.set_static_shapes(True).build_tables(self.device)
             self.ddp = compile_static(self.ddp)
         self.epoch, self.step_in_epoch, self.global_step = 0, 0, 0
-        # Model selection score on the validation sequences: mean t_rel, or ATE where they are all under 100 m.
+        # Model selection on the validation sequences (`selection_score`)
         self.best_score, self.best_metric = math.inf, None
         # runs without the auxiliary losses keep their CSV columns
         fields = LOG_FIELDS + (["match"] if cfg.match.weight > 0 else []) + (
@@ -203,6 +221,12 @@ class Trainer(EpochLoop):
         self.global_step, self.best_score = state["global_step"], state["best_score"]
         self.best_metric = state["best_metric"] or None
         set_rng_state(state["rng"])
+        if self.best_metric is not None and (self.best_metric == "val_rpe") != (self.cfg.select_by == "rpe"):
+            # a run from before the RPE selection (or one switched back): its best score is in another unit
+            if self.dist.is_main:
+                tqdm.write(f"{path}: best.pt was chosen by {self.best_metric}; this run now selects by "
+                           f"{self.cfg.select_by}, from its next validated epoch on", file=sys.stderr)
+            self.best_score, self.best_metric = math.inf, None
 
     def save(self) -> None:
         from dvlo.checkpoint import save_checkpoint
@@ -249,7 +273,12 @@ class Trainer(EpochLoop):
     def validate(self) -> dict[str, float | None]:
         from dvlo.metrics.report import evaluate_trajectories
 
-        return validation_fields(evaluate_trajectories(stream_sequences(self.model, self.val_seqs, self.device)))
+        # A compiled run trains with static shapes; users stream with the default path, which is also faster eager.
+        self.model.set_static_shapes(False)
+        try:
+            return validation_fields(evaluate_trajectories(stream_sequences(self.model, self.val_seqs, self.device)))
+        finally:
+            self.model.set_static_shapes(self.cfg.compile)
 
     # ---- the loop (dvlo.train.loop) ----------------------------------------------------------------------
     def fit(self) -> dict:
@@ -278,11 +307,11 @@ class Trainer(EpochLoop):
         if self.val_seqs and self.epoch % self.cfg.val_every_epochs == 0 and self.dist.is_main:
             val = self.validate()
             self.logger.log(self.global_step, {"epoch": self.epoch, **val})
-            metric = "val_t_rel" if val["val_t_rel"] is not None else "val_ate"
-            if self.best_metric not in (None, metric):  # never compare a t_rel with an ATE
-                metric = self.best_metric
-            score = val[metric]
+            metric, score = selection_score(val, self.cfg, self.best_metric)
+            extra = {**self._meta(), **val, metric: score}
+            if self.cfg.keep_epoch_checkpoints:
+                save_checkpoint(self.run_dir / "epochs" / f"epoch-{self.epoch:03d}.pt", self.model, extra=extra)
             if score is not None and score < self.best_score:
                 self.best_score, self.best_metric = score, metric
-                save_checkpoint(self.run_dir / "best.pt", self.model, extra={**self._meta(), **val})
+                save_checkpoint(self.run_dir / "best.pt", self.model, extra=extra)
         self.save()
