@@ -47,6 +47,11 @@ def test_a_moving_sweep_is_put_back_together():
     out = deskew(scan, t, xi)
     np.testing.assert_allclose(out[:, :3], world, atol=1e-4)
     np.testing.assert_array_equal(out[:, 3], scan[:, 3])
+    # A driver's missing returns (zeros) are no points: they stay at the origin, where the dropout rule counts them.
+    scan[::2, :3] = 0
+    out = deskew(scan, t, xi)
+    np.testing.assert_array_equal(out[::2, :3], 0)
+    np.testing.assert_allclose(out[1::2, :3], world[1::2], atol=1e-4)
 
 
 def test_azimuth_times_of_a_clockwise_sweep_from_the_back():

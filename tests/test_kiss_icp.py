@@ -120,6 +120,19 @@ def test_wrapper_recovers_the_known_motion(drive):
     assert_motions_match(est, np.linalg.inv(gt[0]) @ gt)
 
 
+def test_a_dropped_scan_is_not_registered(drive):
+    """The streaming baseline skips a driver's empty scan as `dvlo.Odometry` does: the previous motion for it, and
+    the next scan registered against the last good one (KISS-ICP itself would register nothing, or fail)."""
+    gt, scans = drive
+    odo = KissIcpOdometry()
+    est = [odo.step(scans[0]), odo.step(scans[1]), odo.step(np.zeros((500, 4), np.float32))]
+    est += [odo.step(scan) for scan in scans[2:]]
+    assert odo.dropped_frames == [2]
+    est = np.stack(est)
+    np.testing.assert_allclose(est[2], est[1] @ est[1], atol=1e-12)  # frame 1's motion once more
+    assert_motions_match(np.delete(est, 2, axis=0), np.linalg.inv(gt[0]) @ gt)  # the rest is the true drive
+
+
 def test_dvlo_odometry_kiss_icp_recovers_the_known_motion(drive, run_cli, tmp_path):
     """Through the command, from files: the written cam0 trajectory has the true camera motion."""
     gt, scans = drive

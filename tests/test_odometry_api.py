@@ -170,5 +170,10 @@ def test_a_dropped_scan_gets_the_previous_motion_and_the_next_frame_the_last_goo
     W1 = odo.step(s1, im1)
     dropped = odo.step(np.zeros((500, 4), np.float32), im1)  # a driver's empty scan
     np.testing.assert_allclose(dropped, W1 @ W1, atol=1e-12)  # frame 1's motion once more, not a jump
-    np.testing.assert_allclose(odo.step(s2, im2), W1 @ T21, atol=1e-9)  # against frame 1, the last good one
-    assert odo.dropped_frames == [2]
+    W3 = odo.step(s2, im2)
+    np.testing.assert_allclose(W3, W1 @ T21, atol=1e-9)  # against frame 1, the last good one
+    # Two drops in a row: each continues the trajectory's last frame-to-frame motion, here frame 3's
+    M3 = np.linalg.inv(dropped) @ W3
+    np.testing.assert_allclose(odo.step(np.zeros((0, 4), np.float32), im2), W3 @ M3, atol=1e-9)
+    np.testing.assert_allclose(odo.step(np.zeros((0, 4), np.float32), im2), W3 @ M3 @ M3, atol=1e-9)
+    assert odo.dropped_frames == [2, 4, 5]

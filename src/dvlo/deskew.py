@@ -84,11 +84,13 @@ def transform_by_twists(p: np.ndarray, xi: np.ndarray) -> np.ndarray:
 
 def deskew(scan: np.ndarray, times_s: np.ndarray, twist_per_s: np.ndarray) -> np.ndarray:
     """Move each point of `scan` ([N, 3+] float, extra columns kept) measured `times_s` ([N] s) after the reference
-    time into the reference frame: p_ref = exp(t · ξ) · p. `twist_per_s` [6] is (ρ, ω) per second."""
+    time into the reference frame: p_ref = exp(t · ξ) · p. `twist_per_s` [6] is (ρ, ω) per second. Points at the
+    origin stay there: they are missing returns (`dvlo.data.dropouts`), not measurements."""
     scan = np.asarray(scan)
     out = np.array(scan, dtype=np.float32, copy=True)
-    xi = np.asarray(times_s, dtype=np.float64)[:, None] * np.asarray(twist_per_s, dtype=np.float64)[None]  # [N, 6]
-    out[:, :3] = transform_by_twists(scan[:, :3].astype(np.float64), xi)
+    hit = np.any(scan[:, :3] != 0, axis=1)  # [N]
+    xi = np.asarray(times_s, dtype=np.float64)[hit, None] * np.asarray(twist_per_s, dtype=np.float64)[None]  # [M, 6]
+    out[hit, :3] = transform_by_twists(scan[hit, :3].astype(np.float64), xi)
     return out
 
 

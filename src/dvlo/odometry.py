@@ -25,7 +25,7 @@ import torch
 from dvlo.checkpoint import load_checkpoint
 from dvlo.compiled import compile_static
 from dvlo.data.calib import Calib, read_calib
-from dvlo.data.dropouts import DropoutDetector, returns
+from dvlo.data.dropouts import DroppedScanGuard
 from dvlo.direct_alignment import AlignFrame, AlignmentConfig, DirectAligner
 from dvlo.errors import DvloInputError
 from dvlo.machine import denormals_flushed
@@ -61,8 +61,7 @@ class Odometry:
         self._last_motion: np.ndarray | None = None  # the last step's T (frame i−1 -> i−2), the alignment's prior
         self._poses: list[np.ndarray] = []
         self._prev_pose = np.eye(4)  # the pose of the frame `_prev` encodes (a dropped frame is not one)
-        self._dropouts = DropoutDetector()
-        self.dropped_frames: list[int] = []  # frames given the previous motion
+        self._dropped = DroppedScanGuard()
         # torch.compile of the two stages, off by default: on the 2-core CPU it was no faster than eager
         # (docs/performance-log.md). True: inductor; "reduce-overhead": inductor and CUDA graphs (on a GPU); any other
         # string names a torch.compile backend. Compiled, the network runs with static shapes
@@ -102,20 +101,20 @@ class Odometry:
     def reset(self) -> None:
         """Start a new trajectory: the next step returns the identity again."""
         self._prev, self._prev_align, self._last_motion, self._poses = None, None, None, []
-        self._prev_pose, self._dropouts, self.dropped_frames = np.eye(4), DropoutDetector(), []
+        self._prev_pose, self._dropped = np.eye(4), DroppedScanGuard()
 
     def step(self, scan: np.ndarray, image: np.ndarray | None = None) -> np.ndarray:
         """One frame -> its 4×4 float64 pose in the first frame (identity on the first call).
 
-        A dropped scan (almost no returns, `dvlo.data.dropouts`) is not registered: it gets the previous motion, its
-        index goes to `dropped_frames`, and the next frame is registered against the last good one."""
+        A dropped scan (almost no returns, `dvlo.data.dropouts.DroppedScanGuard`) is not registered: it gets the
+        previous motion, its index goes to `dropped_frames`, and the next frame is registered against the last good
+        one."""
         scan = _check_scan(scan)
         image = _check_image(image)
-        if self._dropouts(returns(scan)):
-            self.dropped_frames.append(len(self._poses))
-            motion = np.eye(4) if self._last_motion is None else self._last_motion
-            self._poses.append(self._poses[-1] @ motion if self._poses else np.eye(4))
-            return self._poses[-1].copy()
+        dropped = self._dropped.pose_if_dropped(scan, self._poses)
+        if dropped is not None:
+            self._poses.append(dropped)
+            return dropped.copy()
         with torch.inference_mode(), denormals_flushed():  # a trained network's denormals: see dvlo.machine
             batch = batch_frames([scan], None if image is None else [image], self.calib, self.config,
                                  device=self.device)
@@ -136,6 +135,11 @@ class Odometry:
         self._prev, self._prev_align, self._prev_pose = feat, align, pose
         self._poses.append(pose)
         return pose.copy()
+
+    @property
+    def dropped_frames(self) -> list[int]:
+        """Indices of the frames whose scans were dropped, given the previous motion."""
+        return self._dropped.frames
 
     @property
     def poses(self) -> np.ndarray:

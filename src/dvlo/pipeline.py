@@ -17,7 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dvlo.data.calib import Calib
-from dvlo.data.dropouts import DropoutDetector, dropout_warning, returns
+from dvlo.data.dropouts import dropout_warning, returns
 from dvlo.data.kitti import KittiOdometrySequence
 from dvlo.deskew import ConstantVelocity, azimuth_times, field_times
 from dvlo.errors import FrameError
@@ -93,8 +93,9 @@ def run_sequence(seq: KittiOdometrySequence, odometry, method: str, device: str 
                  warn: Callable[[str], None] = _stderr) -> OdometryRun:
     """Stream every frame through `odometry.step`; a bad frame stops the run with its index and file.
 
-    A dropped scan (`dvlo.data.dropouts`) is not registered: `warn` is told, naming the frame, and the frame gets
-    the previous frame's motion; the next frame is registered against the last good one. `strict` stops instead.
+    A dropped scan is not registered: `odometry` gives it the previous frame's motion and registers the next frame
+    against the last good one (`dvlo.data.dropouts.DroppedScanGuard`), and `warn` is told, naming the frame, or
+    with `strict` the run stops. Dropped frames are not timed.
     `deskew` moves each scan's points to the middle of its sweep first (`dvlo.deskew`), with the velocity of the
     last two poses, for either method alike.
     """
@@ -104,31 +105,27 @@ def run_sequence(seq: KittiOdometrySequence, odometry, method: str, device: str 
     lidar_poses = np.empty((n, 4, 4))
     ms = np.full(n, np.nan)
     counters = cpu_counters()
-    detect, motion, dropped = DropoutDetector(), np.eye(4), []  # motion: the last frame's, frame i -> i−1
+    dropped = []
     deskewer = ConstantVelocity() if deskew else None
     # disable=None: a bar on a terminal only, so a log or a caller's pipe gets the error line alone.
     for i in tqdm(range(n), desc=f"{method} {seq.name}", unit="frame", disable=None if progress else True):
         scan, image = seq.scan(i), seq.image(i)
-        n_returns = returns(scan)
-        if detect(n_returns):
-            if strict:
-                raise FrameError(seq.scan_paths[i], i, f"a dropped scan ({n_returns} returns; --strict)")
-            warn(dropout_warning(i, seq.scan_paths[i], n_returns))
-            dropped.append(i)
-            lidar_poses[i] = lidar_poses[i - 1] @ motion if i else np.eye(4)
-            continue
         if deskewer is not None:
             scan = deskewer(scan, sweep_times(seq, i, scan))
-        t0 = time.perf_counter()
+        t0, n_dropped = time.perf_counter(), len(odometry.dropped_frames)
         try:
             pose = odometry.step(scan, image)
         except FrameError:
             raise
         except ValueError as e:  # shape problems inside a step: say which frame
             raise FrameError(seq.scan_paths[i], i, str(e)) from None
-        ms[i] = 1000.0 * (time.perf_counter() - t0)
-        if i:
-            motion = np.linalg.inv(lidar_poses[i - 1]) @ pose
+        if len(odometry.dropped_frames) > n_dropped:
+            if strict:
+                raise FrameError(seq.scan_paths[i], i, f"a dropped scan ({returns(scan)} returns; --strict)")
+            warn(dropout_warning(i, seq.scan_paths[i], returns(scan)))
+            dropped.append(i)
+        else:
+            ms[i] = 1000.0 * (time.perf_counter() - t0)
         lidar_poses[i] = pose
         if deskewer is not None:
             deskewer.update(pose, float(seq.times[i]))

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from dvlo.data.dropouts import DroppedScanGuard
+
 
 class KissIcpOdometry:
     """Wraps kiss_icp.KissICP. `.step(scan, image=None)` returns the 4x4 LiDAR pose of this frame in frame 0.
@@ -23,8 +25,18 @@ class KissIcpOdometry:
         if voxel_size is not None:
             config.mapping.voxel_size = voxel_size
         self._icp = KissICP(config)
+        self._poses: list[np.ndarray] = []
+        self._dropped = DroppedScanGuard()  # as dvlo.Odometry: a dropped scan is not registered
+
+    @property
+    def dropped_frames(self) -> list[int]:
+        return self._dropped.frames
 
     def step(self, scan: np.ndarray, image: np.ndarray | None = None) -> np.ndarray:
-        xyz = np.ascontiguousarray(np.asarray(scan)[:, :3], dtype=np.float64)
-        self._icp.register_frame(xyz, np.zeros(len(xyz)))
-        return self._icp.last_pose.copy()
+        pose = self._dropped.pose_if_dropped(scan, self._poses)
+        if pose is None:
+            xyz = np.ascontiguousarray(np.asarray(scan)[:, :3], dtype=np.float64)
+            self._icp.register_frame(xyz, np.zeros(len(xyz)))
+            pose = self._icp.last_pose.copy()
+        self._poses.append(pose)
+        return pose.copy()

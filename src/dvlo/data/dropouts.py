@@ -2,8 +2,8 @@
 lost packet burst, a scanner still spinning up).
 
 Odometry on such a scan is meaningless: there is nothing to register, and the network returns a pose that jumps.
-`dvlo inspect` lists them; `dvlo odometry` warns, naming the frame, and keeps the previous motion for it (or stops
-with `--strict`).
+`dvlo inspect` lists them. The streaming odometries skip them (`DroppedScanGuard`), and `dvlo odometry` warns,
+naming the frame (or stops with `--strict`).
 
 A scan is dropped when it has fewer than `MIN_POINTS` returns, or fewer than `MIN_SHARE` of the median of the last
 `WINDOW` good scans: the rule holds for any scanner, from a 16-beam puck (~28k points) to an HDL-64E (~120k).
@@ -39,6 +39,29 @@ class DropoutDetector:
         if not dropped:
             self._recent.append(n_returns)
         return dropped
+
+
+class DroppedScanGuard:
+    """The dropped-scan rule of a streaming odometry (`dvlo.Odometry`, `KissIcpOdometry`), in one place.
+
+    A dropped scan is not registered: its pose continues the trajectory by its last frame-to-frame motion, its index
+    goes to `frames`, and the odometry registers the next scan against its last good one.
+    """
+
+    def __init__(self) -> None:
+        self._detect = DropoutDetector()
+        self.frames: list[int] = []  # indices of the dropped frames
+
+    def pose_if_dropped(self, scan: np.ndarray, poses: list[np.ndarray]) -> np.ndarray | None:
+        """`poses`: the odometry's poses so far (4×4, in frame 0), one a frame. None for a good scan (register it);
+        for a dropped one, its pose."""
+        if not self._detect(returns(scan)):
+            return None
+        self.frames.append(len(poses))
+        if not poses:
+            return np.eye(4)
+        motion = np.linalg.inv(poses[-2]) @ poses[-1] if len(poses) > 1 else np.eye(4)  # frame i−1 in frame i−2
+        return poses[-1] @ motion
 
 
 def dropped_frames(n_returns: list[int]) -> list[int]:
