@@ -8,23 +8,25 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import RAW_DATE, RAW_DRIVE
+from conftest import RAW_DATE, RAW_DRIVE, REAL_DATA
 
 from dvlo.direct_alignment import AlignmentConfig, DirectAligner, _subset, grey_pyramid, grid_normals
 from dvlo.sim import SimConfig, build_sequence
 from dvlo.sim.camera import kitti_calib
 from dvlo.sim.config import LidarConfig
 from dvlo.sim.render import FrameRenderer
+from dvlo.trajectory import read_kitti_poses, write_kitti_poses
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-def _frames(preset: str, seed: int, i: int, lidar: LidarConfig | None = None):
-    """Frames i−1 and i of a simulated sequence: ((scan, image) × 2, the true T(i) in the LiDAR frame)."""
+def _frames(preset: str, seed: int, i: int, lidar: LidarConfig | None = None, trajectory=None):
+    """Frames i−1 and i of a simulated sequence (`trajectory`: a KITTI poses file to replay): ((scan, image) × 2,
+    the true T(i) in the LiDAR frame)."""
     cfg = SimConfig.for_preset(preset, seed=seed, frames=i + 1)
     if lidar is not None:
         cfg = dataclasses.replace(cfg, lidar=lidar)
-    r = FrameRenderer(build_sequence(cfg, "00"), cfg, 0)
+    r = FrameRenderer(build_sequence(cfg, "00", trajectory), cfg, 0)
     out = []
     for k in (i - 1, i):
         hits, surf, _, dirs = r.camera_hits(k)
@@ -40,6 +42,14 @@ def tunnel():
 @pytest.fixture(scope="module")
 def urban():
     return _frames("urban", 1, 10)
+
+
+@pytest.fixture(scope="module")
+def sharp_turn(tmp_path_factory):
+    """KITTI 00's sharpest turn replayed (its frames 3678-3686, 4.4-4.8° of yaw a frame at about 0.5 m a frame)."""
+    path = tmp_path_factory.mktemp("turn") / "00.txt"
+    write_kitti_poses(path, read_kitti_poses(REAL_DATA / "odometry-poses" / "00.txt")[3678:3687])
+    return _frames("urban", 1, 8, trajectory=path)
 
 
 def _perturbed(T: np.ndarray, dt: np.ndarray, yaw_deg: float) -> np.ndarray:
@@ -80,6 +90,22 @@ def test_urban_pose_is_refined_in_all_six_degrees(urban):
     assert t_err < 0.03 and r_err < 0.05, (t_err, r_err)
     images_only = _refine(frames, start, AlignmentConfig(geometry_weight=0.0))
     assert _errors(images_only, T_true)[0] < 0.05
+
+
+def test_a_sharp_turn_under_or_over_turned_by_the_network_comes_back(sharp_turn):
+    """Issue #29 saw `--align` keep a sharp turn's under-turn. The network's yaw a fifth short (or a quarter long)
+    and 10 cm off sideways: the alignment must land on the true turn."""
+    frames, T_true = sharp_turn
+    yaw = math.degrees(math.atan2(T_true[1, 0], T_true[0, 0]))
+    assert abs(yaw) > 4.0  # a sharp turn indeed
+    for gain in (0.8, 1.25):
+        start = _perturbed(T_true, np.array([0.0, 0.1, 0.0]), (gain - 1.0) * yaw)
+        assert _errors(start, T_true)[1] > 0.9
+        t_err, r_err = _errors(_refine(frames, start), T_true)
+        assert t_err < 0.03 and r_err < 0.05, (gain, t_err, r_err)
+    # A network that missed the whole turn is beyond the move limit (3°): its pose is kept, not a guess
+    missed = _perturbed(T_true, np.zeros(3), -yaw)
+    assert np.array_equal(_refine(frames, missed), missed)
 
 
 def test_alignment_moving_too_far_is_refused(tunnel):
