@@ -9,7 +9,8 @@ trainer's log.csv columns (val_t_rel, val_rpe_t, ...) in DIR/NAME/validation.jso
 compared with the first on the same frame pairs: per drive, the mean per-frame RPE of each and their difference,
 and pooled over all frames the mean difference with a standard error from the spread of the per-drive
 differences (a drive's frames are correlated, so the frames are not independent samples; the drives are taken as
-such). This is for checkpoints saved mid-epoch, which the trainer does not validate. Use --threads 1 on a shared
+such). With one drive (a short real one, such as KITTI raw 0009), blocks of 5 consecutive frame pairs stand in for
+the drives. This is for checkpoints saved mid-epoch, which the trainer does not validate. Use --threads 1 on a shared
 machine.
 """
 
@@ -25,8 +26,9 @@ import numpy as np
 from dvlo.errors import DvloInputError
 
 
-def paired_rpe(pairs_a: dict, pairs_b: dict) -> dict:
-    """Per drive and pooled per-frame RPE of two estimates of the same drives, and B − A."""
+def paired_rpe(pairs_a: dict, pairs_b: dict, block: int = 5) -> dict:
+    """Per drive and pooled per-frame RPE of two estimates of the same drives, and B − A. `block`: the frame pairs
+    of a block, the unit of the standard error when there is only one drive."""
     from dvlo.metrics.trajectory import frame_errors, rpe_errors
 
     drives, diffs_t, diffs_r, n = {}, [], [], []
@@ -48,9 +50,17 @@ def paired_rpe(pairs_a: dict, pairs_b: dict) -> dict:
     def se(per: np.ndarray, mean: float) -> float | None:
         return float(np.sqrt((w**2 * (per - mean) ** 2).sum() * k / (k - 1))) if k > 1 else None
 
+    def block_se(d: np.ndarray) -> float | None:  # one drive: the spread of its blocks' means
+        m = len(d) // block
+        return float(d[: m * block].reshape(m, block).mean(1).std(ddof=1) / np.sqrt(m)) if m > 1 else None
+
     pooled_t, pooled_r = float(np.concatenate(diffs_t).mean()), float(np.concatenate(diffs_r).mean())
-    return {"drives": drives, "d_rpe_t": pooled_t, "d_rpe_t_se": se(per_t, pooled_t), "d_rpe_r": pooled_r,
-            "d_rpe_r_se": se(per_r, pooled_r), "drives_b_better_t": int((per_t < 0).sum()),
+    if k > 1:
+        se_t, se_r, se_from = se(per_t, pooled_t), se(per_r, pooled_r), "drives"
+    else:
+        se_t, se_r, se_from = block_se(diffs_t[0]), block_se(diffs_r[0]), f"{block}-frame blocks"
+    return {"drives": drives, "d_rpe_t": pooled_t, "d_rpe_t_se": se_t, "d_rpe_r": pooled_r,
+            "d_rpe_r_se": se_r, "se_from": se_from, "drives_b_better_t": int((per_t < 0).sum()),
             "drives_b_better_r": int((per_r < 0).sum()), "drives_total": k}
 
 
@@ -102,7 +112,7 @@ def main() -> None:
         pm = {k: "" if cmp[f"{k}_se"] is None else f" ± {cmp[f'{k}_se']:.4f}" for k in ("d_rpe_t", "d_rpe_r")}
         print(f"{name} − {ref}: pooled RPE {cmp['d_rpe_t']:+.4f}{pm['d_rpe_t']} m, {cmp['d_rpe_r']:+.4f}"
               f"{pm['d_rpe_r']} °; better on {cmp['drives_b_better_t']} / {cmp['drives_b_better_r']} of "
-              f"{cmp['drives_total']} drives (t / r)")
+              f"{cmp['drives_total']} drives (t / r); standard errors from the {cmp['se_from']}")
 
 
 if __name__ == "__main__":

@@ -31,3 +31,18 @@ def test_paired_rpe_by_hand():
     assert cmp["d_rpe_t_se"] == pytest.approx(0.1125)
     assert cmp["d_rpe_r"] == pytest.approx(0.0, abs=1e-9)
     assert (cmp["drives_b_better_t"], cmp["drives_total"]) == (1, 2)
+
+
+def test_one_drive_takes_its_standard_error_from_blocks_of_frames():
+    """One drive of 20 frame pairs: A exact, B's steps long by 0.1, 0.3, 0.1, 0.3 m in blocks of 5. Pooled B − A is
+    0.2 m; the blocks' means 0.1, 0.3, 0.1, 0.3 have a standard deviation of sqrt(4 · 0.01 / 3), so the standard
+    error is that over sqrt(4): 0.0577 m."""
+    vc = load_script("validate_checkpoints")
+    gt = _straight(21, 1.0)
+    est = gt.copy()
+    est[1:, 2, 3] = np.cumsum(1.0 + np.repeat([0.1, 0.3, 0.1, 0.3], 5))
+    cmp = vc.paired_rpe({"x": (gt, gt)}, {"x": (gt, est)})
+    assert cmp["d_rpe_t"] == pytest.approx(0.2)
+    assert cmp["d_rpe_t_se"] == pytest.approx(np.sqrt(0.04 / 3) / 2)
+    assert cmp["se_from"] == "5-frame blocks"
+    assert cmp["d_rpe_r_se"] == pytest.approx(0.0, abs=1e-9)
