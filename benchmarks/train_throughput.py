@@ -13,6 +13,8 @@ optimiser and DDP's all-reduce are all counted:
   inductor's on-disk cache makes a later round's compile shorter;
 - `denormals-1x1`: `eager-1x1` with DVLO_FLUSH_DENORMALS=0, the code as it ran before 2026-12-18 (denormal floats
   on the CPU's slow path). With `--init` a trained checkpoint, where they matter.
+`--base REV` also runs every mode on another git revision (checked out into a temporary worktree, its `src` first on
+PYTHONPATH), before this checkout's in each round; the ratios are then to the base's `eager-1x1`.
 The modes run one after another, round after round (the host's drift falls on every mode alike). A mode's
 pairs/s is the median of its logged intervals (`log.csv`, every `--log-every` steps) after the first interval,
 which holds the start-up (and the compile); the time to the first logged interval is reported beside it.
@@ -54,8 +56,9 @@ def logged_rates(log_csv: Path) -> tuple[list[float], float]:
     return rates, statistics.median(rates[1:] or rates)
 
 
-def run_mode(mode: str, args: argparse.Namespace, out: Path) -> dict:
-    """One `dvlo train` run of `mode` -> its logged pairs/s intervals and wall times."""
+def run_mode(mode: str, args: argparse.Namespace, out: Path, src: Path | None = None) -> dict:
+    """One `dvlo train` run of `mode` (with `src`: the dvlo package of another tree) -> its logged pairs/s
+    intervals and wall times."""
     procs, threads, extra, extra_env = MODES[mode]
     train = ["--data", str(args.data), "--train", args.train, "--val", args.val, "--config", args.config,
              "--batch-size", str(args.batch_size), "--max-steps", str(args.steps), "--log-every", str(args.log_every),
@@ -66,6 +69,8 @@ def run_mode(mode: str, args: argparse.Namespace, out: Path) -> dict:
     else:
         cmd = [str(BIN / "torchrun"), f"--nproc_per_node={procs}", "-m", "dvlo", "train", *train]
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), **extra_env}
+    if src is not None:
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, (str(src), env.get("PYTHONPATH"))))
     t0 = time.monotonic()
     done = subprocess.run(cmd, env=env, capture_output=True, text=True)
     wall = time.monotonic() - t0
@@ -90,6 +95,7 @@ def main(argv: list[str] | None = None) -> None:
                     "src/dvlo/assets/dvlo.pt: a trained network makes denormal floats, a fresh one hardly any)")
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--modes", default=",".join(MODES))
+    ap.add_argument("--base", help="also run every mode on this git revision, first in each round")
     ap.add_argument("--json", type=Path, help="also write the results here (timing.json-style)")
     args = ap.parse_args(argv)
     modes = args.modes.split(",")
@@ -102,16 +108,30 @@ def main(argv: list[str] | None = None) -> None:
 
     rounds: list[dict[str, dict]] = []
     with tempfile.TemporaryDirectory() as tmp:
-        for r in range(args.rounds):
-            rounds.append({})
-            for mode in modes:
-                out = Path(tmp) / f"{mode}-{r}"
-                rounds[-1][mode] = run_mode(mode, args, out)
-                shutil.rmtree(out, ignore_errors=True)
-                print(f"round {r + 1}: {mode} {rounds[-1][mode]['pairs_per_s']:.2f} pairs/s", flush=True)
-    base = "eager-1x1" if "eager-1x1" in modes else modes[0]
+        trees: list[tuple[str, Path | None]] = [("", None)]  # (label suffix, src of the dvlo package)
+        if args.base:
+            worktree = Path(tmp) / "base"
+            subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(worktree), args.base],
+                           check=True, capture_output=True)
+            trees.insert(0, (f" @ {args.base}", worktree / "src"))
+        labels = [mode + suffix for suffix, _ in trees for mode in modes]
+        try:
+            for r in range(args.rounds):
+                rounds.append({})
+                for suffix, src in trees:
+                    for mode in modes:
+                        out = Path(tmp) / f"{mode}-{r}"
+                        rounds[-1][mode + suffix] = run_mode(mode, args, out, src)
+                        shutil.rmtree(out, ignore_errors=True)
+                        print(f"round {r + 1}: {mode + suffix} {rounds[-1][mode + suffix]['pairs_per_s']:.2f} "
+                              "pairs/s", flush=True)
+        finally:
+            if args.base:
+                subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(worktree)],
+                               capture_output=True)
+    base = ("eager-1x1" if "eager-1x1" in modes else modes[0]) + trees[0][0]
     rows = []
-    for mode in modes:
+    for mode in labels:
         rates = [rd[mode]["pairs_per_s"] for rd in rounds]
         ratios = [rd[mode]["pairs_per_s"] / rd[base]["pairs_per_s"] for rd in rounds]
         first = [rd[mode]["first_interval_s"] for rd in rounds]
@@ -128,7 +148,7 @@ def main(argv: list[str] | None = None) -> None:
         first = " / ".join(f"{v:.0f}" for v in row["first_interval_s"])
         print(f"| {row['mode']} | {row['pairs_per_s']:.2f} | {row['ratio']:.2f} | {each} | {first} |")
     if args.json:
-        result = {"host": host, "date": time.strftime("%Y-%m-%d"), "config": args.config,
+        result = {"host": host, "date": time.strftime("%Y-%m-%d"), "config": args.config, "base": args.base,
                   "batch_size": args.batch_size, "steps": args.steps, "rounds": args.rounds,
                   "init": None if args.init is None else str(args.init), "rows": rows,
                   "raw": rounds}

@@ -146,6 +146,37 @@ def test_a_compiled_run_validates_with_the_default_path(raw_root, tmp_path, monk
     assert all(m.static_shapes for m in statics)  # training goes on with static shapes
 
 
+def test_range_images_made_by_the_loader_train_the_same(raw_root, one_thread):
+    """The training loader makes the range images in its workers (`PairCollate`); the loss and every gradient must
+    be those of the network making them itself, bit for bit, with the paper's augmentation on."""
+    from dataclasses import replace
+
+    from dvlo.data.kitti import KittiOdometrySequence
+    from dvlo.data.pairs import AugmentConfig, OdometryPairs
+    from dvlo.model import DVLO
+    from dvlo.model.config import DVLOConfig
+    from dvlo.train.trainer import PairCollate
+
+    cfg = DVLOConfig.small()
+    pairs = OdometryPairs([KittiOdometrySequence(raw_root, "00")], AugmentConfig(), seed=3)
+    batch = PairCollate(cfg)([pairs[i] for i in (1, 2, 4)])
+    assert batch.source.grid is not None and batch.source.aug is not None
+    bare = replace(batch, source=replace(batch.source, grid=None), target=replace(batch.target, grid=None))
+    torch.manual_seed(0)
+    model = DVLO(cfg).train()
+    grads = []
+    for b in (batch, bare):
+        model.zero_grad()
+        torch.manual_seed(1)  # training draws its K random neighbours from the global generator
+        loss, _ = model.compute_loss(model(b.source, b.target), b.T_gt)
+        loss.backward()
+        grads.append([p.grad.clone() for p in model.parameters()])
+        if b is batch:
+            first = loss.item()
+    assert loss.item() == first
+    assert all(torch.equal(a, b) for a, b in zip(*grads))
+
+
 def test_init_starts_from_a_checkpoints_weights(raw_root, tmp_path, run_cli, one_thread):
     from dvlo.checkpoint import read_checkpoint
     from dvlo.model import DVLO

@@ -127,7 +127,7 @@ class DVLO(nn.Module):
     def encode(self, frame: FrameBatch) -> list[PointLevel]:
         """One frame -> its globally fused point features F_G at l0..l3 (spec §1-§5)."""
         cfg = self.config
-        grid = _range_image(frame, cfg)  # range image + (u', v') and fusion mask per pixel (§1)
+        grid = frame.grid if frame.grid is not None else _range_image(frame, cfg)  # + (u', v'), fusion mask (§1)
         image_feats = self.image_branch(frame.image) if self.fused else None  # 4 × [B, C_l, H_I, W_I] (§3)
         levels: list[PointLevel] = []
         xyz, valid, feat = grid.xyz, grid.valid, None

@@ -43,6 +43,9 @@ class FrameBatch:
     Tr: Tensor  # [B, 4, 4] velodyne -> cam0
     aug: Tensor | None = None  # [B, 4, 4] augmentation already applied to `points` (training); pixel coordinates
     # and the radius filter use the unaugmented points T_aug⁻¹ · p (spec §7)
+    # The range image of these frames when it was made with them (`batch_frames(range_image=True)`: the training
+    # loader makes it in its worker processes, off the training step); None: `DVLO.encode` makes it.
+    grid: GridInputs | None = None
 
     def to(self, device: torch.device | str) -> "FrameBatch":
         return replace(
@@ -59,6 +62,9 @@ class GridInputs:
     valid: Tensor  # [B, H, W]
     uv: Tensor  # [B, H, W, 2] pixel coordinates (u', v') in the (padded) input image, 0 where not fusable
     fusable: Tensor  # [B, H, W] bool: valid and passes the fusion mask of §1
+
+    def to(self, device: torch.device | str) -> "GridInputs":
+        return GridInputs(*(getattr(self, f.name).to(device) for f in fields(self)))
 
 
 def normalise_image(image: np.ndarray | Tensor) -> Tensor:
@@ -128,8 +134,10 @@ def batch_frames(
     config: DVLOConfig,
     aug: Tensor | np.ndarray | None = None,
     device: torch.device | str = "cpu",
+    range_image: bool = False,
 ) -> FrameBatch:
-    """Collate frames: scans `[N_b, 3|4]` (reflectance dropped), images `[H_b, W_b, 3]` uint8, one Calib each."""
+    """Collate frames: scans `[N_b, 3|4]` (reflectance dropped), images `[H_b, W_b, 3]` uint8, one Calib each.
+    `range_image`: make their range image too (on the CPU, before moving to `device`)."""
     B = len(scans)
     pts = [torch.as_tensor(np.asarray(s, dtype=np.float32)[:, :3]) for s in scans]
     if max(p.shape[0] for p in pts) == 0:  # all scans empty: one invalid dummy point keeps every shape non-empty
@@ -156,7 +164,10 @@ def batch_frames(
             image[b, :, : x.shape[1], : x.shape[2]] = x
             hw[b, 0], hw[b, 1] = x.shape[1], x.shape[2]
     aug_t = None if aug is None else torch.as_tensor(np.asarray(aug), dtype=torch.float32)
-    return FrameBatch(points, valid, image, hw, P2, Tr, aug_t).to(device)
+    frames = FrameBatch(points, valid, image, hw, P2, Tr, aug_t)
+    if range_image:
+        frames = replace(frames, grid=range_image_inputs(frames, config))
+    return frames.to(device)
 
 
 def range_image_inputs(frame: FrameBatch, config: DVLOConfig) -> GridInputs:

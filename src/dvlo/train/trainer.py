@@ -73,9 +73,10 @@ class PairBatch:
 
 
 class PairCollate:
-    """`list[PairSample]` -> `PairBatch`: a DataLoader collate_fn, so that padding the scans and resizing and
-    normalising the images run in the loader process, beside the training step (profiled: about 8 % of a small
-    preset step when the main process did it). Frames of different N are padded by `batch_frames`."""
+    """`list[PairSample]` -> `PairBatch`: a DataLoader collate_fn, so that padding the scans, resizing and
+    normalising the images and making the range images run in the loader process, beside the training step
+    (profiled with the main process doing them: about 8 % of a small preset step for the images, 11 % for the range
+    images, `benchmarks/step_parts.py`). Frames of different N are padded by `batch_frames`."""
 
     def __init__(self, model_cfg: DVLOConfig) -> None:
         self.model_cfg = model_cfg
@@ -85,7 +86,7 @@ class PairCollate:
 
         def frames(xyz: str, image: str, aug: str) -> FrameBatch:
             return batch_frames([getattr(s, xyz) for s in samples], [getattr(s, image) for s in samples], calibs,
-                                self.model_cfg, aug=np.stack([getattr(s, aug) for s in samples]))
+                                self.model_cfg, aug=np.stack([getattr(s, aug) for s in samples]), range_image=True)
 
         T_gt = torch.as_tensor(np.stack([s.T_gt for s in samples]), dtype=torch.float32)
         return PairBatch(frames("xyz1", "image1", "aug1"), frames("xyz2", "image2", "aug2"), T_gt)
