@@ -1,5 +1,5 @@
 """Where a training step's time goes: the forward of each part of the network, the rest of the forward, and the
-backward, on real pairs of a sequence, as a table.
+backward, on real pairs of a sequence, as a table; and beside it what the loader's worker does for a batch.
 
     .venv/bin/python benchmarks/step_parts.py --data data/sim --sequence 07 --checkpoint src/dvlo/assets/dvlo.pt
     .venv/bin/python benchmarks/step_parts.py --data data/sim --sequence 07 --config paper --batch-size 2 --json OUT
@@ -7,7 +7,13 @@ backward, on real pairs of a sequence, as a table.
 One step is `model(source, target)`, the paper's loss and its backward, in training mode, with denormals flushed as
 `dvlo train` runs it. A part's time is wall time between forward hooks on its modules (one thread: the hooks add a
 few microseconds a call), and the range image's the time of its function; "rest of the forward" is the forward's
-time less the parts' (the glue between them). The first `--warmup` steps are not counted; each column is the median over `--steps`.
+time less the parts' (the glue between them). The first `--warmup` steps are not counted; each column is the
+median over `--steps`.
+
+The loader's rows are the trainer's data path (`OdometryPairs` with the paper's augmentation, `PairCollate`) in this
+one process: reading and pairing the batch's frames, then collating it (padding, images, range images). With
+`--workers 1` they run in a worker beside the step, so a step faster than them waits for its batch. For the step's
+own rows the batch's range images are dropped, so that the network makes (and the table times) them.
 """
 
 from __future__ import annotations
@@ -19,7 +25,6 @@ import statistics
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 
@@ -88,12 +93,14 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
+    from dataclasses import replace
+
     from dvlo.checkpoint import load_checkpoint
     from dvlo.data.kitti import KittiOdometrySequence
+    from dvlo.data.pairs import AugmentConfig, OdometryPairs
     from dvlo.machine import denormals_flushed, machine_description
     from dvlo.model import DVLO
-    from dvlo.model.inputs import batch_frames
-    from dvlo.train.trainer import resolve_model_config
+    from dvlo.train.trainer import PairCollate, resolve_model_config
 
     if args.checkpoint:
         model = load_checkpoint(args.checkpoint)[0]
@@ -101,13 +108,18 @@ def main() -> None:
         torch.manual_seed(0)
         model = DVLO(resolve_model_config(args.config))
     model.train()
-    seq = KittiOdometrySequence(args.data, args.sequence)
     B = args.batch_size
-    frames = [(seq.scan(i), seq.image(i)) for i in range(B + 1)]
-    source = batch_frames([f[0] for f in frames[1:]], [f[1] for f in frames[1:]], [seq.calib] * B, model.config)
-    target = batch_frames([f[0] for f in frames[:-1]], [f[1] for f in frames[:-1]], [seq.calib] * B, model.config)
-    lidar = seq.calib.cam_to_lidar(seq.poses[: B + 1])  # [B+1, 4, 4] LiDAR poses
-    T_gt = torch.as_tensor(np.linalg.inv(lidar[:-1]) @ lidar[1:], dtype=torch.float32)  # frame i in frame i−1
+    pairs = OdometryPairs([KittiOdometrySequence(args.data, args.sequence)], AugmentConfig())
+    collate = PairCollate(model.config)
+    loader = []  # (load s, collate s) per batch
+    for step in range(args.warmup + args.steps):
+        t0 = time.perf_counter()
+        samples = [pairs[(step * B + b) % len(pairs)] for b in range(B)]
+        t1 = time.perf_counter()
+        batch = collate(samples)
+        loader.append((t1 - t0, time.perf_counter() - t1))
+    loader = loader[args.warmup:]
+    source, target, T_gt = replace(batch.source, grid=None), replace(batch.target, grid=None), batch.T_gt
 
     import dvlo.model.dvlo as network
 
@@ -137,10 +149,16 @@ def main() -> None:
     print("| part | s | share of the step |\n|---|---|---|")
     for k, v in median.items():
         print(f"| {k} | {v:.3f} | {100 * v / step_s:.0f} % |")
+    load = {"loading the pairs": statistics.median(x[0] for x in loader),
+            "collating (padding, images, range images)": statistics.median(x[1] for x in loader)}
+    print("\nThe loader, in one process, for a batch (median s):\n\n| stage | s | share of the step |\n|---|---|---|")
+    for k, v in load.items():
+        print(f"| {k} | {v:.3f} | {100 * v / step_s:.0f} % |")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({
-            "median_s": median, "steps": rows, "batch_size": B, "threads": args.threads,
+            "median_s": median, "loader_median_s": load, "steps": rows, "loader": loader, "batch_size": B,
+            "threads": args.threads,
             "checkpoint": args.checkpoint, "config": None if args.checkpoint else args.config,
             "data": f"{args.data} {args.sequence}", "machine": machine_description(),
             "python": platform.python_version(), "torch": torch.__version__}, indent=2) + "\n")

@@ -24,7 +24,10 @@ def test_parts_add_up_to_the_forward(sequence_template, tmp_path, monkeypatch, o
     monkeypatch.setattr(sys, "argv", ["step_parts.py", "--data", str(sequence_template), "--sequence", "00",
                                       "--batch-size", "2", "--steps", "1", "--warmup", "0", "--json", str(out)])
     step_parts.main()
-    result = json.loads(out.read_text())["median_s"]
+    raw = json.loads(out.read_text())
+    result = raw["median_s"]
+    assert set(raw["loader_median_s"]) == {"loading the pairs", "collating (padding, images, range images)"}
+    assert all(v > 0 for v in raw["loader_median_s"].values())
     parts = [k for k in result if k not in ("rest of the forward", "forward", "loss and backward")]
     assert {"point branch", "image branch", "Local Fusers", "refinement (l2, l1, l0)", "range image (§1)"} <= set(parts)
     assert all(result[k] > 0 for k in parts)  # each part's hooks fired
