@@ -75,8 +75,8 @@ class PairBatch:
 class PairCollate:
     """`list[PairSample]` -> `PairBatch`: a DataLoader collate_fn, so that padding the scans, resizing and
     normalising the images and making the range images run in the loader process, beside the training step
-    (profiled with the main process doing them: about 8 % of a small preset step for the images, 11 % for the range
-    images, `benchmarks/step_parts.py`). Frames of different N are padded by `batch_frames`."""
+    (profiled with the main process doing them: about 8 % of a small preset step for the images, 11-19 % for the
+    range images, `benchmarks/step_parts.py`). Frames of different N are padded by `batch_frames`."""
 
     def __init__(self, model_cfg: DVLOConfig) -> None:
         self.model_cfg = model_cfg
