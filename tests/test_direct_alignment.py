@@ -94,7 +94,7 @@ def test_urban_pose_is_refined_in_all_six_degrees(urban):
 
 def test_a_sharp_turn_under_or_over_turned_by_the_network_comes_back(sharp_turn):
     """Issue #29 saw `--align` keep a sharp turn's under-turn. The network's yaw a fifth short (or a quarter long)
-    and 10 cm off sideways: the alignment must land on the true turn."""
+    and 10 cm off sideways, or the whole turn missed: the alignment must land on the true turn."""
     frames, T_true = sharp_turn
     yaw = math.degrees(math.atan2(T_true[1, 0], T_true[0, 0]))
     assert abs(yaw) > 4.0  # a sharp turn indeed
@@ -103,9 +103,12 @@ def test_a_sharp_turn_under_or_over_turned_by_the_network_comes_back(sharp_turn)
         assert _errors(start, T_true)[1] > 0.9
         t_err, r_err = _errors(_refine(frames, start), T_true)
         assert t_err < 0.03 and r_err < 0.05, (gain, t_err, r_err)
-    # A network that missed the whole turn is beyond the move limit (3°): its pose is kept, not a guess
-    missed = _perturbed(T_true, np.zeros(3), -yaw)
-    assert np.array_equal(_refine(frames, missed), missed)
+    # A network that missed the whole turn (4.8°) is within the move limit (6°) and comes back too
+    t_err, r_err = _errors(_refine(frames, _perturbed(T_true, np.zeros(3), -yaw)), T_true)
+    assert t_err < 0.03 and r_err < 0.05, ("missed", t_err, r_err)
+    # beyond the limit the network's pose is kept, not a guess
+    far = _perturbed(T_true, np.zeros(3), 7.0)
+    assert np.array_equal(_refine(frames, far), far)
 
 
 def test_alignment_moving_too_far_is_refused(tunnel):

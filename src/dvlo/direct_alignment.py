@@ -70,7 +70,8 @@ class AlignmentConfig:
     huber: float = 0.04  # Huber threshold on the photometric residual (grey level in [0, 1])
     damping: float = 1e-4  # Levenberg-Marquardt damping, relative to the diagonal
     max_translation: float = 3.0  # m: a refinement moving the translation further than this is refused
-    max_rotation_deg: float = 3.0  # ... and the rotation further than this
+    max_rotation_deg: float = 6.0  # ... and the rotation further than this (3.0 until 2026-12-18: the same poses
+    # on the nine validation drives and on real 0009, but a network that missed a sharp turn's 4.8° was kept)
     geometry_weight: float = 10.0  # weight of the LiDAR point-to-plane term beside the images; 0: images only
     geometry_huber: float = 0.05  # m, Huber threshold of the point-to-plane residual (0.1 until the second start
     # below: validation mean t_rel 0.22 with 0.1, 0.14 % with 0.05; without that start 0.05 lost the highway)
