@@ -89,8 +89,10 @@ def deskew(scan: np.ndarray, times_s: np.ndarray, twist_per_s: np.ndarray) -> np
     scan = np.asarray(scan)
     out = np.array(scan, dtype=np.float32, copy=True)
     hit = np.any(scan[:, :3] != 0, axis=1)  # [N]
-    xi = np.asarray(times_s, dtype=np.float64)[hit, None] * np.asarray(twist_per_s, dtype=np.float64)[None]  # [M, 6]
-    out[hit, :3] = transform_by_twists(scan[hit, :3].astype(np.float64), xi)
+    # Boolean indexing copies the scan (4-5 ms a KITTI scan): only where some return is missing.
+    sel = slice(None) if hit.all() else hit
+    xi = np.asarray(times_s, dtype=np.float64)[sel, None] * np.asarray(twist_per_s, dtype=np.float64)[None]  # [M, 6]
+    out[sel, :3] = transform_by_twists(scan[sel, :3].astype(np.float64), xi)
     return out
 
 
