@@ -28,6 +28,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +38,19 @@ RAW_DATE = REPO / "data" / "kitti" / "raw-mini" / "2011_09_26"
 DRIVE = "2011_09_26_drive_0013_sync"
 ORDER = [0, 1, 2, 3, 4, 3, 2, 1] * 2
 WARMUP = 3
+
+
+@contextmanager
+def revision_tree(rev: str):
+    """A temporary detached git worktree of `rev` -> its path; removed afterwards. (Also train_throughput.py's.)"""
+    with tempfile.TemporaryDirectory() as tmp:
+        tree = Path(tmp) / "base"
+        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(tree), rev],
+                       capture_output=True, check=True)
+        try:
+            yield tree
+        finally:
+            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(tree)], capture_output=True)
 
 
 def child(config: str, threads: int, mode: str, local_fusion: str, finest_level: int) -> None:
@@ -170,23 +184,16 @@ def main() -> None:
                           text=True, check=True).stdout.strip()
     dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no"],
                            capture_output=True, text=True, check=True).stdout.strip()
-    with tempfile.TemporaryDirectory() as tmp:
-        base_tree = Path(tmp) / "base"
-        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(base_tree), rev],
-                       capture_output=True, check=True)
-        try:
-            counters = cpu_counters()
-            rounds = {"base": [], "this": []}
-            for r in range(args.rounds):
-                for side, tree in (("base", base_tree), ("this", REPO)):
-                    rounds[side].append(run_child(tree, args.config, args.threads, args.mode, args.local_fusion,
-                                                   args.finest_level, args.malloc == "keep"))
-                print(f"round {r + 1}/{args.rounds}: base {rounds['base'][-1]['cpu']:.1f}, this checkout "
-                      f"{rounds['this'][-1]['cpu']:.1f} CPU ms/{unit}", file=sys.stderr)
-            steal = steal_share(counters, cpu_counters())
-        finally:
-            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(base_tree)],
-                           capture_output=True)
+    with revision_tree(rev) as base_tree:
+        counters = cpu_counters()
+        rounds = {"base": [], "this": []}
+        for r in range(args.rounds):
+            for side, tree in (("base", base_tree), ("this", REPO)):
+                rounds[side].append(run_child(tree, args.config, args.threads, args.mode, args.local_fusion,
+                                               args.finest_level, args.malloc == "keep"))
+            print(f"round {r + 1}/{args.rounds}: base {rounds['base'][-1]['cpu']:.1f}, this checkout "
+                  f"{rounds['this'][-1]['cpu']:.1f} CPU ms/{unit}", file=sys.stderr)
+        steal = steal_share(counters, cpu_counters())
     # Poses: every frame. Losses: the first step only, because later steps start from weights that rounding has
     # already moved apart.
     n = 1 if args.mode == "train" else len(ORDER)

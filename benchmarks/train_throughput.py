@@ -34,7 +34,10 @@ import subprocess
 import sys
 import tempfile
 import time
+from contextlib import nullcontext
 from pathlib import Path
+
+from compare_revisions import revision_tree  # benchmarks/, this script's folder, is on sys.path
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -107,28 +110,20 @@ def main(argv: list[str] | None = None) -> None:
     from dvlo.machine import cpu_name
 
     rounds: list[dict[str, dict]] = []
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, (revision_tree(args.base) if args.base else nullcontext()) as base:
         trees: list[tuple[str, Path | None]] = [("", None)]  # (label suffix, src of the dvlo package)
-        if args.base:
-            worktree = Path(tmp) / "base"
-            subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(worktree), args.base],
-                           check=True, capture_output=True)
-            trees.insert(0, (f" @ {args.base}", worktree / "src"))
+        if base is not None:
+            trees.insert(0, (f" @ {args.base}", base / "src"))
         labels = [mode + suffix for suffix, _ in trees for mode in modes]
-        try:
-            for r in range(args.rounds):
-                rounds.append({})
-                for suffix, src in trees:
-                    for mode in modes:
-                        out = Path(tmp) / f"{mode}-{r}"
-                        rounds[-1][mode + suffix] = run_mode(mode, args, out, src)
-                        shutil.rmtree(out, ignore_errors=True)
-                        print(f"round {r + 1}: {mode + suffix} {rounds[-1][mode + suffix]['pairs_per_s']:.2f} "
-                              "pairs/s", flush=True)
-        finally:
-            if args.base:
-                subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(worktree)],
-                               capture_output=True)
+        for r in range(args.rounds):
+            rounds.append({})
+            for suffix, src in trees:
+                for mode in modes:
+                    out = Path(tmp) / f"{mode}-{r}"
+                    rounds[-1][mode + suffix] = run_mode(mode, args, out, src)
+                    shutil.rmtree(out, ignore_errors=True)
+                    print(f"round {r + 1}: {mode + suffix} {rounds[-1][mode + suffix]['pairs_per_s']:.2f} pairs/s",
+                          flush=True)
     base = ("eager-1x1" if "eager-1x1" in modes else modes[0]) + trees[0][0]
     rows = []
     for mode in labels:
