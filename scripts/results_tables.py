@@ -26,6 +26,7 @@ DOCUMENTS = ("README.md", "MODEL_CARD.md")
 HELD_OUT = (("21", "urban"), ("22", "suburban"), ("23", "highway"), ("24", "tunnel"))  # seen since 2026-12-18
 TEST = (("50", "urban, turns"), ("51", "suburban, turns"), ("52", "mixed, turns"), ("53", "suburban"),
         ("54", "highway"), ("55", "tunnel"), ("56", "highway, KITTI 01"))  # the test set of 2026-12-18
+SHIPPED_TEST = "test-2026-12-18-r20-epoch19"  # the test set run once for the shipped checkpoint
 METHODS = ("dvlo", "dvlo-align", "kiss-icp")  # dvlo.pipeline.COMPARED, in its order
 LABELS = {"dvlo": "DVLO", "dvlo-align": "DVLO + direct alignment", "kiss-icp": "KISS-ICP"}
 VARIANTS = ("fused", "lidar-only", "lof-only", "gof-only", "attention", "conv")
@@ -182,8 +183,9 @@ def real_drive_table() -> list[str]:
 
 
 def test_table() -> list[str]:
-    """The test set of 2026-12-18 (50-56): the shipped checkpoint, with --align, and KISS-ICP, evaluated once."""
-    return odometry_table("test-2026-12-18", TEST, raw=False)
+    """The test set of 2026-12-18 (50-56): the shipped checkpoint, with --align, and KISS-ICP, evaluated once for it.
+    Each shipped checkpoint has its own folder; the earlier ones stay as the record of their one evaluation."""
+    return odometry_table(SHIPPED_TEST, TEST, raw=False)
 
 
 def latency_table() -> list[str]:

@@ -82,11 +82,20 @@ def test_gated_image_conv():
         build_global_fuser("adaptive", 16, 8, True)
 
 
-def test_paper_settings_build_and_shipped_checkpoint_loads():
-    """Every deviation switched to the paper's side builds a network; the shipped checkpoint, saved before these
-    fields existed, loads into the default (ours) config."""
+# Config fields added after the first checkpoints were written (runs 1-19 and their resume states lack them).
+LATER_FIELDS = ("image_block_second", "head_init", "loss_quat_sign", "gated_image_conv")
+
+
+def test_paper_settings_build_and_checkpoints_without_the_later_fields_load(tmp_path):
+    """Every deviation switched to the paper's side builds a network; the shipped checkpoint loads into the default
+    (ours) config, and so does one saved before these fields existed (their defaults are what it trained with)."""
     cfg = DVLOConfig.small(image_block_second="conv", loss_quat_sign="as_predicted", head_init="default",
                            cv_knn_max_dist=100.0, global_fusion="gated", gated_image_conv=True)
     assert DVLO(cfg).config.cv_knn_max_dist == 100.0
     model, _ = load_checkpoint(shipped_checkpoint(), expected_config=DVLOConfig.small())
+    assert model.config == DVLOConfig.small()
+    payload = torch.load(shipped_checkpoint(), map_location="cpu", weights_only=False)
+    payload["config"] = {k: v for k, v in payload["config"].items() if k not in LATER_FIELDS}
+    torch.save(payload, tmp_path / "old.pt")
+    model, _ = load_checkpoint(tmp_path / "old.pt", expected_config=DVLOConfig.small())
     assert model.config == DVLOConfig.small()
