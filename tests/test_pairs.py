@@ -121,3 +121,52 @@ def test_wider_gaps_and_reversal_keep_ground_truth_consistent():
     assert 0.3 < reversed_ / (len(seq) - 1) < 0.7
     with pytest.raises(ValueError):
         PairingConfig(max_gap=0)
+
+
+class WideImageSequence(FakeSequence):
+    """FakeSequence with KITTI-sized images and points all around the car, so a camera crop has work to do."""
+
+    def image(self, i):
+        return np.zeros((375, 1242, 3), np.uint8)
+
+
+def _image_columns(xyz):
+    """Pixel column and depth of LiDAR points in camera 2, through the library's torch projection."""
+    import torch
+
+    from dvlo.geometry.projection import project_to_image
+
+    uv, depth, _ = project_to_image(*(torch.as_tensor(a, dtype=torch.float64) for a in (xyz, CALIB.P2, CALIB.Tr)))
+    return uv[:, 0].numpy(), depth.numpy()
+
+
+def test_camera_field_mask_keeps_what_the_camera_sees_and_the_margin():
+    from dvlo.data.pairs import camera_field_mask
+
+    xyz = WideImageSequence().scan(0)[:, :3]
+    u, depth = _image_columns(xyz)
+    for margin in (0.0, 0.25):
+        keep = camera_field_mask(xyz, CALIB, 1242, margin)
+        inside = (depth > 0) & (u >= -margin * 1242) & (u <= (1 + margin) * 1242)
+        assert (keep == inside).all() and 0.1 < keep.mean() < 0.6, margin
+    assert not camera_field_mask(xyz[xyz[:, 0] < -1], CALIB, 1242, 0.25).any()  # nothing behind the car
+    assert camera_field_mask(xyz, CALIB, 1242, 0.25).sum() > camera_field_mask(xyz, CALIB, 1242, 0.0).sum()
+
+
+def test_camera_crop_keeps_the_recorded_camera_field_of_both_frames_under_augmentation():
+    """The crop is taken on the points as recorded, before the rigid augmentation moves one frame."""
+    from dvlo.data.pairs import camera_field_mask
+
+    seq = WideImageSequence()
+    whole = OdometryPairs([seq], augment=AugmentConfig(), seed=3)
+    crop = OdometryPairs([seq], augment=AugmentConfig(), seed=3, camera_crop=0.25)
+    for k in range(1, len(crop)):
+        s, w = crop[k], whole[k]
+        np.testing.assert_allclose(s.T_gt, w.T_gt)  # the same augmentation and target
+        for xyz, aug, frame in ((s.xyz1, s.aug1, s.index), (s.xyz2, s.aug2, s.target_index)):
+            recorded = seq.scan(frame)[:, :3]
+            expected = recorded[camera_field_mask(recorded, CALIB, 1242, 0.25)]
+            np.testing.assert_allclose(transform(np.linalg.inv(aug), xyz), expected, atol=1e-4)
+            assert len(xyz) < 0.6 * len(recorded)
+    with pytest.raises(ValueError):
+        OdometryPairs([seq], camera_crop=-0.1)
