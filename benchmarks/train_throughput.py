@@ -13,8 +13,6 @@ optimiser and DDP's all-reduce are all counted:
   inductor's on-disk cache makes a later round's compile shorter;
 - `denormals-1x1`: `eager-1x1` with DVLO_FLUSH_DENORMALS=0, the code as it ran before 2026-12-18 (denormal floats
   on the CPU's slow path). With `--init` a trained checkpoint, where they matter.
-- `camera-crop-1x1`: `eager-1x1` with `--camera-crop 0.25`, training on the points in the camera's field only
-  (widened by a quarter of the image width on each side; about 30 % of a KITTI-like scan).
 `--base REV` also runs every mode on another git revision (checked out into a temporary worktree, its `src` first on
 PYTHONPATH), before this checkout's in each round; the ratios are then to the base's `eager-1x1`.
 The modes run one after another, round after round (the host's drift falls on every mode alike). A mode's
@@ -51,7 +49,6 @@ MODES: dict[str, tuple[int, int, tuple[str, ...], dict[str, str]]] = {
     "ddp-2x1": (2, 1, (), {}),
     "compiled-1x1": (1, 1, ("--compile",), {}),
     "denormals-1x1": (1, 1, (), {"DVLO_FLUSH_DENORMALS": "0"}),  # as before 2026-12-18: denormals not flushed
-    "camera-crop-1x1": (1, 1, ("--camera-crop", "0.25"), {}),
 }
 
 

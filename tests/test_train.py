@@ -177,17 +177,6 @@ def test_range_images_made_by_the_loader_train_the_same(raw_root, one_thread):
     assert all(torch.equal(a, b) for a, b in zip(*grads))
 
 
-def test_camera_crop_reaches_the_training_pairs(raw_root, tmp_path, run_cli, one_thread):
-    """`--camera-crop` is recorded in config.json and trains on other points: the same seed's first loss changes."""
-    import json
-
-    _train(run_cli, raw_root, tmp_path / "whole", "--max-steps", "1")
-    _train(run_cli, raw_root, tmp_path / "crop", "--max-steps", "1", "--camera-crop", "0.25")
-    assert json.loads((tmp_path / "crop" / "config.json").read_text())["train"]["camera_crop"] == 0.25
-    assert json.loads((tmp_path / "whole" / "config.json").read_text())["train"]["camera_crop"] is None
-    assert _losses(tmp_path / "crop")[1] != _losses(tmp_path / "whole")[1]
-
-
 def test_init_starts_from_a_checkpoints_weights(raw_root, tmp_path, run_cli, one_thread):
     from dvlo.checkpoint import read_checkpoint
     from dvlo.model import DVLO

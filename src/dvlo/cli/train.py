@@ -101,10 +101,6 @@ def train_cmd(
                                            help="Weight of the auxiliary dense motion loss: each level's points "
                                            "moved by its pose against T_gt (not the paper's: 0; "
                                            "dvlo.train.dense_loss)."),
-    camera_crop: float = typer.Option(None, "--camera-crop", min=0.0,
-                                     help="Train on the points in the camera's field only, widened by "
-                                     "this many image widths on each side (not the paper's: whole "
-                                     "scans); validation streams whole scans."),
     device: str = typer.Option("cpu", "--device", callback=check_device, help="cpu or cuda."),
     bag: BagOptions = None,
 ) -> None:
@@ -135,7 +131,7 @@ def train_cmd(
             pairing=PairingConfig(max_gap=max_gap, reverse_probability=reverse_prob),
             optim=OptimConfig(lr=lr, lr_step_epochs=lr_step_epochs), match=MatchLossConfig(weight=match_weight),
             bag=bag,
-            dense_aux_weight=dense_aux_weight, camera_crop=camera_crop,
+            dense_aux_weight=dense_aux_weight,
         )
     if resume:  # a resumed run may get a new time or step budget, and its data may have moved
         cfg = cfg.model_copy(update={"max_steps": max_steps, "max_minutes": max_minutes,

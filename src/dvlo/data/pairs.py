@@ -4,7 +4,6 @@ augmentation (spec architecture.md §7).
 Convention: frame i is f1 (the source), frame i−1 is f2 (the target); `T_gt` maps LiDAR points of frame i into
 LiDAR frame i−1: T_gt = Tr⁻¹ (P_{i−1}⁻¹ P_i) Tr. Frame 0 pairs with itself at the identity. `PairingConfig` can
 widen the pairs to (i, i−g) and swap their order; both keep the points and the images consistent.
-`camera_crop` keeps only the points in and around the camera's field (a cheaper pair, not the paper's).
 """
 
 from __future__ import annotations
@@ -91,16 +90,6 @@ class PairSample:
     meta: dict = field(default_factory=dict)
 
 
-def camera_field_mask(xyz: np.ndarray, calib: Calib, image_width: int, margin: float) -> np.ndarray:
-    """`[N, 3]` LiDAR points -> `[N]` bool: in front of camera 2 and within its image columns widened by `margin`
-    image widths on each side. Rows are not limited: the scanner's vertical field lies inside KITTI's image."""
-    cam = xyz @ calib.Tr[:3, :3].T + calib.Tr[:3, 3]  # [N, 3] camera 0 frame
-    img = cam @ calib.P2[:3, :3].T + calib.P2[:3, 3]  # [N, 3]
-    depth = img[:, 2]
-    u = img[:, 0] / np.where(depth > 1e-6, depth, 1.0)
-    return (depth > 1e-6) & (u >= -margin * image_width) & (u <= (1.0 + margin) * image_width)
-
-
 class OdometryPairs:
     """Pairs (i, i−1) of one or more sequences, in a flat index. Map-style: works with torch's DataLoader."""
 
@@ -110,12 +99,7 @@ class OdometryPairs:
         augment: AugmentConfig | None = None,
         seed: int = 0,
         pairing: PairingConfig | None = None,
-        camera_crop: float | None = None,
     ):
-        """`camera_crop`: None (the paper) trains on whole scans; a margin m >= 0 keeps only each scan's points that
-        camera 2 sees, widened by m image widths on each side (`camera_field_mask`). The network computes only
-        the valid pixels of its grid, so a pair costs about the kept share of a whole one; the points outside the
-        image get no image features anyway."""
         for seq in sequences:
             if seq.poses is None:
                 raise DvloInputError(seq.poses_path, getattr(seq, "missing_poses", "training needs ground-truth "
@@ -124,9 +108,6 @@ class OdometryPairs:
         self.augment = augment if augment is not None and augment.enabled else None
         self.seed = seed
         self.pairing = pairing if pairing is not None and pairing.enabled else None
-        if camera_crop is not None and camera_crop < 0:
-            raise ValueError(f"camera_crop must be None or a margin >= 0, got {camera_crop}")
-        self.camera_crop = camera_crop
         self.epoch = 0  # set by the trainer so augmentation differs per epoch yet stays reproducible
         self.index = [(s, i) for s, seq in enumerate(sequences) for i in range(len(seq))]
 
@@ -156,9 +137,6 @@ class OdometryPairs:
         xyz2 = xyz1 if j == i else seq.scan(j)[:, :3]
         image1 = seq.image(i)
         image2 = image1 if j == i else seq.image(j)
-        if self.camera_crop is not None:  # before the augmentation: the crop follows the camera as recorded
-            xyz1 = xyz1[camera_field_mask(xyz1, seq.calib, image1.shape[1], self.camera_crop)]
-            xyz2 = xyz2[camera_field_mask(xyz2, seq.calib, image2.shape[1], self.camera_crop)]
         T_gt = self.ground_truth(s, i, j)
         a1, a2 = xyz1, xyz2
         aug1, aug2 = np.eye(4), np.eye(4)

@@ -69,9 +69,6 @@ class TrainConfig(BaseModel):
     # value, not a DVLOConfig one: the network and its weights are the same either way, so a checkpoint trained with
     # it still loads as (and `--init`s) the paper config; config.json and the checkpoints' `extra` record it.
     dense_aux_weight: float = Field(0.0, ge=0.0)
-    # Not the paper's: train on the points in camera 2's field only, widened by this many image widths on each side
-    # (dvlo.data.pairs.camera_field_mask); None trains on whole scans. Validation always streams whole scans.
-    camera_crop: float | None = Field(None, ge=0.0)
     max_steps: int | None = None  # stop after this many optimiser steps in total (CPU budgets)
     max_minutes: float | None = None  # stop cleanly, with a checkpoint, after this much wall time
     checkpoint_every_steps: int | None = None  # also save mid-epoch, so a killed run resumes near where it was

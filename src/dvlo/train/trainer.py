@@ -156,8 +156,7 @@ class Trainer(EpochLoop):
         if overlap:
             raise DvloInputError(Path(cfg.data), f"sequences {sorted(overlap)} are in both --train and --val")
         self.show_progress = progress and self.dist.is_main
-        self.train_data = OdometryPairs(train_seqs, cfg.augment, seed=cfg.seed, pairing=cfg.pairing,
-                                        camera_crop=cfg.camera_crop)
+        self.train_data = OdometryPairs(train_seqs, cfg.augment, seed=cfg.seed, pairing=cfg.pairing)
         self.collate = PairCollate(self.model_cfg)
         self.sampler = EpochSampler(len(self.train_data), cfg.seed, self.dist.rank, self.dist.world)
         self.steps_per_epoch = len(self.sampler) // cfg.batch_size
