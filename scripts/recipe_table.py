@@ -1,0 +1,89 @@
+"""One table of every training run in training/: its recipe, its budget and its validation, from the committed files.
+
+    .venv/bin/python scripts/recipe_table.py [training/small-sim]
+
+Each run folder holds the `config.json` and `log.csv` that `dvlo train` wrote. The budget is the run's logged steps,
+the pairs they saw (steps × batch) and the hours of training they took, summed from the logged pairs/s (the
+validation passes are not counted). The validation columns are the trainer's own: the mean t_rel over the run's
+validation sequences, and the pooled per-frame RPE where the log has it (from run 20 on). The validation sets and
+hosts differ between runs, so a row is comparable with the rows of the same validation set only; the model card and
+the training log give the paired comparisons that chose the shipped weights.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import re
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def read_run(folder: Path) -> dict:
+    """A run folder -> its config's recipe, its budget and its validation rows."""
+    cfg = json.loads((folder / "config.json").read_text())["train"]
+    with open(folder / "log.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    hours, last = 0.0, 0
+    for r in rows:
+        if r.get("pairs_per_s"):
+            step = int(r["step"])
+            hours += (step - last) * cfg["batch_size"] / float(r["pairs_per_s"]) / 3600
+            last = step
+    val = [(int(r["epoch"]), float(r["val_t_rel"]), r.get("val_rpe_t") or None, r.get("val_rpe_r") or None)
+           for r in rows if r.get("val_t_rel")]
+    steps = max(int(r["step"]) for r in rows)
+    return {"cfg": cfg, "steps": steps, "pairs": steps * cfg["batch_size"], "hours": hours, "val": val}
+
+
+def recipe(cfg: dict) -> str:
+    """What a run's config sets, in a few words."""
+    aug = cfg["augment"]
+    parts = [f"lr {cfg['optim']['lr']:g} ×{cfg['optim']['lr_decay']:g}/{cfg['optim']['lr_step_epochs']} ep",
+             "no augmentation" if not aug["enabled"] else
+             ("paper augmentation" if aug.get("probability", 1.0) >= 1 else f"augmentation p {aug['probability']:g}")]
+    pairing = cfg.get("pairing") or {}
+    if pairing.get("max_gap", 1) > 1 or pairing.get("reverse_probability", 0) > 0:
+        parts.append(f"gap ≤{pairing['max_gap']}, reversed {pairing['reverse_probability']:g}")
+    if (cfg.get("match") or {}).get("weight", 0) > 0:
+        parts.append(f"match loss {cfg['match']['weight']:g}")
+    if cfg.get("dense_aux_weight", 0) > 0:
+        parts.append(f"dense loss {cfg['dense_aux_weight']:g}")
+    parts.append(f"{len(cfg['train'])} training sequences")
+    return ", ".join(parts)
+
+
+def table(root: Path) -> list[str]:
+    def run_number(p: Path) -> tuple[int, str]:
+        m = re.match(r"(\d+)", p.name)
+        return (int(m.group(1)) if m else 10**6, p.name)
+
+    lines = ["| run | starts from | recipe | steps | pairs | hours | validation | best mean t_rel % (epoch) | "
+             "pooled RPE m / ° at the lowest RPE (epoch) |", "|---|---|---|---|---|---|---|---|---|"]
+    folders = [p for p in root.iterdir() if (p / "log.csv").is_file()]
+    extra = sorted(p.parent for p in root.glob("*/*/log.csv") if not (p.parent.parent / "log.csv").is_file())
+    for folder in sorted(folders, key=run_number) + extra:
+        run = read_run(folder)
+        cfg, val = run["cfg"], run["val"]
+        init = "random" if cfg.get("init") is None else Path(cfg["init"]).name
+        best = min(val, key=lambda v: v[1]) if val else None
+        with_rpe = [v for v in val if v[2] is not None]
+        rpe = min(with_rpe, key=lambda v: float(v[2]) + float(v[3])) if with_rpe else None
+        lines.append(" | ".join([
+            f"| `{folder.relative_to(root)}`", init, recipe(cfg), str(run["steps"]), f"{run['pairs']:,}", f"{run['hours']:.1f}",
+            ",".join(cfg["val"]), f"{best[1]:.2f} ({best[0]})" if best else "-",
+            f"{float(rpe[2]):.3f} / {float(rpe[3]):.3f} ({rpe[0]})" if rpe else "-"]) + " |")
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    root = Path(args[0]) if args else REPO / "training" / "small-sim"
+    print("\n".join(table(root)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
