@@ -10,7 +10,8 @@ compared with the first on the same frame pairs: per drive, the mean per-frame R
 and pooled over all frames the mean difference with a standard error from the spread of the per-drive
 differences (a drive's frames are correlated, so the frames are not independent samples; the drives are taken as
 such). With one drive (a short real one, such as KITTI raw 0009), blocks of 5 consecutive frame pairs stand in for
-the drives. This is for checkpoints saved mid-epoch, which the trainer does not validate. Use --threads 1 on a shared
+the drives. Beside the means, the pooled median per-frame RPE of each: on a short real drive one lost frame can
+set most of the mean's difference. This is for checkpoints saved mid-epoch, which the trainer does not validate. Use --threads 1 on a shared
 machine.
 """
 
@@ -31,7 +32,7 @@ def paired_rpe(pairs_a: dict, pairs_b: dict, block: int = 5) -> dict:
     of a block, the unit of the standard error when there is only one drive."""
     from dvlo.metrics.trajectory import frame_errors, rpe_errors
 
-    drives, diffs_t, diffs_r, n = {}, [], [], []
+    drives, diffs_t, diffs_r, n, frames = {}, [], [], [], {"ta": [], "tb": [], "ra": [], "rb": []}
     for name, (gt, est_a) in pairs_a.items():
         ta, ra = rpe_errors(gt, est_a, frame_errors(gt, est_a))  # [n-1] m, degrees
         tb, rb = rpe_errors(gt, pairs_b[name][1], frame_errors(gt, pairs_b[name][1]))
@@ -39,6 +40,8 @@ def paired_rpe(pairs_a: dict, pairs_b: dict, block: int = 5) -> dict:
                         "rpe_r_a": float(ra.mean()), "rpe_r_b": float(rb.mean()), "d_rpe_r": float((rb - ra).mean())}
         diffs_t.append(tb - ta)
         diffs_r.append(rb - ra)
+        for key, v in (("ta", ta), ("tb", tb), ("ra", ra), ("rb", rb)):
+            frames[key].append(v)
         n.append(len(ta))
     per_t = np.array([d["d_rpe_t"] for d in drives.values()])
     per_r = np.array([d["d_rpe_r"] for d in drives.values()])
@@ -59,7 +62,10 @@ def paired_rpe(pairs_a: dict, pairs_b: dict, block: int = 5) -> dict:
         se_t, se_r, se_from = se(per_t, pooled_t), se(per_r, pooled_r), "drives"
     else:
         se_t, se_r, se_from = block_se(diffs_t[0]), block_se(diffs_r[0]), f"{block}-frame blocks"
+    median = {k: float(np.median(np.concatenate(v))) for k, v in frames.items()}
     return {"drives": drives, "d_rpe_t": pooled_t, "d_rpe_t_se": se_t, "d_rpe_r": pooled_r,
+            "median_rpe_t_a": median["ta"], "median_rpe_t_b": median["tb"], "median_rpe_r_a": median["ra"],
+            "median_rpe_r_b": median["rb"],
             "d_rpe_r_se": se_r, "se_from": se_from, "drives_b_better_t": int((per_t < 0).sum()),
             "drives_b_better_r": int((per_r < 0).sum()), "drives_total": k}
 
@@ -112,7 +118,9 @@ def main() -> None:
         pm = {k: "" if cmp[f"{k}_se"] is None else f" ± {cmp[f'{k}_se']:.4f}" for k in ("d_rpe_t", "d_rpe_r")}
         print(f"{name} − {ref}: pooled RPE {cmp['d_rpe_t']:+.4f}{pm['d_rpe_t']} m, {cmp['d_rpe_r']:+.4f}"
               f"{pm['d_rpe_r']} °; better on {cmp['drives_b_better_t']} / {cmp['drives_b_better_r']} of "
-              f"{cmp['drives_total']} drives (t / r); standard errors from the {cmp['se_from']}")
+              f"{cmp['drives_total']} drives (t / r); standard errors from the {cmp['se_from']}; median per-frame "
+              f"RPE {cmp['median_rpe_t_b']:.4f} m, {cmp['median_rpe_r_b']:.4f} ° against {cmp['median_rpe_t_a']:.4f}, "
+              f"{cmp['median_rpe_r_a']:.4f}")
 
 
 if __name__ == "__main__":

@@ -46,3 +46,18 @@ def test_one_drive_takes_its_standard_error_from_blocks_of_frames():
     assert cmp["d_rpe_t_se"] == pytest.approx(np.sqrt(0.04 / 3) / 2)
     assert cmp["se_from"] == "5-frame blocks"
     assert cmp["d_rpe_r_se"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_median_rpe_sees_past_one_lost_frame():
+    """One drive of 20 frame pairs: A 0.05 m a frame long everywhere, B exact but for one frame that goes 2 m
+    backwards (3 m off). B's mean is worse (+0.1 m), its median is 0: one lost frame sets the whole mean."""
+    vc = load_script("validate_checkpoints")
+    gt = _straight(21, 1.0)
+    a = _straight(21, 1.05)
+    b = gt.copy()
+    b[10:, 2, 3] -= 3.0  # frame pair 9 -> 10 moves −2 m instead of +1
+    cmp = vc.paired_rpe({"x": (gt, a)}, {"x": (gt, b)})
+    assert cmp["d_rpe_t"] == pytest.approx(3.0 / 20 - 0.05)
+    assert cmp["median_rpe_t_a"] == pytest.approx(0.05)
+    assert cmp["median_rpe_t_b"] == pytest.approx(0.0, abs=1e-9)
+    assert cmp["median_rpe_r_b"] == pytest.approx(0.0, abs=1e-9)
