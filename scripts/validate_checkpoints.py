@@ -11,8 +11,8 @@ and pooled over all frames the mean difference with a standard error from the sp
 differences (a drive's frames are correlated, so the frames are not independent samples; the drives are taken as
 such). With one drive (a short real one, such as KITTI raw 0009), blocks of 5 consecutive frame pairs stand in for
 the drives. Beside the means, the pooled median per-frame RPE of each: on a short real drive one lost frame can
-set most of the mean's difference. This is for checkpoints saved mid-epoch, which the trainer does not validate. Use --threads 1 on a shared
-machine.
+set most of the mean's difference. This is for checkpoints saved mid-epoch, which the trainer does not validate.
+Use --threads 1 on a shared machine.
 """
 
 from __future__ import annotations
@@ -64,10 +64,10 @@ def paired_rpe(pairs_a: dict, pairs_b: dict, block: int = 5) -> dict:
         se_t, se_r, se_from = block_se(diffs_t[0]), block_se(diffs_r[0]), f"{block}-frame blocks"
     median = {k: float(np.median(np.concatenate(v))) for k, v in frames.items()}
     return {"drives": drives, "d_rpe_t": pooled_t, "d_rpe_t_se": se_t, "d_rpe_r": pooled_r,
-            "median_rpe_t_a": median["ta"], "median_rpe_t_b": median["tb"], "median_rpe_r_a": median["ra"],
-            "median_rpe_r_b": median["rb"],
             "d_rpe_r_se": se_r, "se_from": se_from, "drives_b_better_t": int((per_t < 0).sum()),
-            "drives_b_better_r": int((per_r < 0).sum()), "drives_total": k}
+            "drives_b_better_r": int((per_r < 0).sum()), "drives_total": k,
+            "median_rpe_t_a": median["ta"], "median_rpe_t_b": median["tb"], "median_rpe_r_a": median["ra"],
+            "median_rpe_r_b": median["rb"]}
 
 
 def main() -> None:
