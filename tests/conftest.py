@@ -27,9 +27,9 @@ RAW_DRIVE = "2011_09_26_drive_0013_sync"
 ODOM_POSES = REAL_DATA / "odometry-poses"
 
 
-def load_script(name: str) -> ModuleType:
-    """scripts/NAME.py as a module (the scripts are not a package)."""
-    spec = importlib.util.spec_from_file_location(name, REPO / "scripts" / f"{name}.py")
+def load_script(name: str, folder: str = "scripts") -> ModuleType:
+    """FOLDER/NAME.py as a module (scripts/ and benchmarks/ are not packages)."""
+    spec = importlib.util.spec_from_file_location(name, REPO / folder / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module

@@ -3,16 +3,12 @@ in order, and the order of the runners rotates from frame to frame."""
 
 from __future__ import annotations
 
-import importlib.util
-
 import numpy as np
 import torch
 
-from conftest import REPO
+from conftest import load_script
 
-_spec = importlib.util.spec_from_file_location("latency", REPO / "benchmarks" / "latency.py")
-latency = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(latency)
+latency = load_script("latency", "benchmarks")
 
 
 class Recorder:

@@ -5,21 +5,11 @@ from __future__ import annotations
 import json
 import sys
 
-
-from conftest import REPO
-
-
-def _benchmark():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("step_parts", REPO / "benchmarks" / "step_parts.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from conftest import load_script
 
 
 def test_parts_add_up_to_the_forward(sequence_template, tmp_path, monkeypatch, one_thread):
-    step_parts = _benchmark()
+    step_parts = load_script("step_parts", "benchmarks")
     out = tmp_path / "parts.json"
     monkeypatch.setattr(sys, "argv", ["step_parts.py", "--data", str(sequence_template), "--sequence", "00",
                                       "--batch-size", "2", "--steps", "1", "--warmup", "0", "--json", str(out)])
