@@ -18,6 +18,8 @@ import re
 import sys
 from pathlib import Path
 
+from dvlo.train.config import TrainConfig
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -70,8 +72,9 @@ def table(root: Path) -> list[str]:
         init = "random" if cfg.get("init") is None else Path(cfg["init"]).name
         best = min(val, key=lambda v: v[1]) if val else None
         with_rpe = [v for v in val if v[2] is not None]
-        # The trainer's selection score: m + 1 m/° × ° (TrainConfig.select_m_per_deg).
-        rpe = min(with_rpe, key=lambda v: float(v[2]) + float(v[3])) if with_rpe else None
+        # The trainer's selection score, m + select_m_per_deg × °, with the run's own weight.
+        per_deg = cfg.get("select_m_per_deg", TrainConfig.model_fields["select_m_per_deg"].default)
+        rpe = min(with_rpe, key=lambda v: float(v[2]) + per_deg * float(v[3])) if with_rpe else None
         lines.append(" | ".join([
             f"| `{folder.relative_to(root)}`", init, recipe(cfg), str(run["steps"]), f"{run['pairs']:,}",
             f"{run['hours']:.1f}", ",".join(cfg["val"]), f"{best[1]:.2f} ({best[0]})" if best else "-",
