@@ -245,13 +245,47 @@ def test_bad_train_inputs(raw_root, tmp_path, run_cli):
 
 
 def test_learning_rate_schedule():
-    from dvlo.train.config import TrainConfig
-    from dvlo.train.trainer import lr_at_epoch
+    from dvlo.train.config import OptimConfig, TrainConfig
+    from dvlo.train.schedule import lr_at_epoch, lr_at_step
 
     cfg = TrainConfig(data=".")
     assert lr_at_epoch(cfg, 0) == 1e-3 and lr_at_epoch(cfg, 12) == 1e-3
     assert lr_at_epoch(cfg, 13) == pytest.approx(7e-4)
     assert lr_at_epoch(cfg, 300) == 1e-5  # 1e-3 · 0.7^23 < 1e-5: the floor
+    # the default (no warm-up) is the paper's step decay at every step, so earlier runs resume unchanged
+    assert all(lr_at_step(cfg, 100 * e + 7, e, 100) == lr_at_epoch(cfg, e) for e in range(40))
+    warm = TrainConfig(data=".", optim=OptimConfig(warmup_steps=10))
+    assert lr_at_step(warm, 0, 0, 100) == pytest.approx(1e-6) and lr_at_step(warm, 5, 0, 100) == pytest.approx(5e-4)
+    assert lr_at_step(warm, 10, 0, 100) == 1e-3 and lr_at_step(warm, 1300, 13, 100) == pytest.approx(7e-4)
+    cos = TrainConfig(data=".", optim=OptimConfig(lr=5e-5, lr_min=1e-6, schedule="cosine", warmup_steps=100,
+                                                  cosine_steps=1100))
+    assert lr_at_step(cos, 50, 0, 956) == pytest.approx(2.5e-5)
+    assert lr_at_step(cos, 100, 0, 956) == pytest.approx(5e-5)
+    assert lr_at_step(cos, 600, 0, 956) == pytest.approx(1e-6 + 0.5 * 4.9e-5)  # half way down the cosine
+    assert lr_at_step(cos, 1100, 1, 956) == pytest.approx(1e-6) and lr_at_step(cos, 5000, 5, 956) == pytest.approx(1e-6)
+    rates = [lr_at_step(cos, k, k // 956, 956) for k in range(100, 1101, 50)]
+    assert rates == sorted(rates, reverse=True) and len(set(rates)) == len(rates)
+    # without cosine_steps the cosine spans the run's epochs
+    assert lr_at_step(cos.model_copy(update={"optim": cos.optim.model_copy(update={"cosine_steps": None}),
+                                             "epochs": 2}), 1012, 1, 506) == pytest.approx(1e-6)
+
+
+def test_a_cosine_run_trains_at_the_scheduled_rates(raw_root, tmp_path, run_cli, one_thread):
+    """`--lr-schedule cosine --warmup-steps`: each logged step's rate is the schedule's, the cosine's length is
+    the --max-steps it was started with, and a resume with another budget keeps it."""
+    import json
+
+    _train(run_cli, raw_root, tmp_path / "c", "--lr", "1e-3", "--lr-min", "1e-4", "--lr-schedule", "cosine",
+           "--warmup-steps", "2", "--max-steps", "3")
+    assert json.loads((tmp_path / "c" / "config.json").read_text())["train"]["optim"]["cosine_steps"] == 3
+    _train(run_cli, raw_root, tmp_path / "c", "--resume", "--max-steps", "4")
+    with open(tmp_path / "c" / "log.csv") as f:
+        lr = {int(r["step"]): float(r["lr"]) for r in csv.DictReader(f) if r["loss"]}
+    # steps 1-2 warm up (rates 1e-6, 5e-4), step 3 is the peak, step 4 is past the cosine's end: the floor
+    assert lr == pytest.approx({1: 1e-6, 2: 5e-4, 3: 1e-3, 4: 1e-4}), lr
+    r = run_cli("train", "--data", raw_root, "--train", "00", "--val", "01", "--config", "small",
+                "--out", tmp_path / "d", "--lr-schedule", "linear")
+    assert_clean_error(r, "--lr-schedule", "must be step or cosine")
 
 
 @pytest.mark.slow

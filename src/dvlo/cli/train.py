@@ -69,6 +69,11 @@ def train_cmd(
     batch_size: int = typer.Option(8, "--batch-size", min=1, help="Pairs per step and process (paper: 8)."),
     lr: float = typer.Option(1e-3, "--lr", min=0.0, help="Initial learning rate (paper: 1e-3)."),
     lr_step_epochs: int = typer.Option(13, "--lr-step-epochs", min=1, help="Decay x0.7 every this many epochs."),
+    lr_schedule: str = typer.Option("step", "--lr-schedule", help="step: the paper's decay (--lr-step-epochs); "
+                                    "cosine: from --lr to --lr-min over --max-steps (or all --epochs)."),
+    lr_min: float = typer.Option(1e-5, "--lr-min", min=0.0, help="The decay's floor (paper: 1e-5)."),
+    warmup_steps: int = typer.Option(0, "--warmup-steps", min=0, help="Linear warm-up over this many steps, "
+                                     "before either schedule (paper: 0)."),
     workers: int = typer.Option(2, "--workers", min=0, help="DataLoader worker processes."),
     threads: int = typer.Option(None, "--threads", min=1, help="torch threads (default: torch's; 1 is fastest on 2 cores)."),
     seed: int = typer.Option(0, "--seed"),
@@ -113,6 +118,8 @@ def train_cmd(
 
     if select_by not in ("rpe", "t_rel"):
         raise DvloInputError(None, f"--select-by must be rpe or t_rel, not {select_by!r}")
+    if lr_schedule not in ("step", "cosine"):
+        raise DvloInputError(None, f"--lr-schedule must be step or cosine, not {lr_schedule!r}")
     if resume:
         saved = out / "config.json"
         if not saved.is_file():
@@ -129,7 +136,10 @@ def train_cmd(
             keep_epoch_checkpoints=keep_epochs,
             augment=AugmentConfig(enabled=not no_augment, probability=augment_prob),
             pairing=PairingConfig(max_gap=max_gap, reverse_probability=reverse_prob),
-            optim=OptimConfig(lr=lr, lr_step_epochs=lr_step_epochs), match=MatchLossConfig(weight=match_weight),
+            # the cosine's length is fixed here, so that a resumed run with another step budget keeps its schedule
+            optim=OptimConfig(lr=lr, lr_step_epochs=lr_step_epochs, lr_min=lr_min, schedule=lr_schedule,
+                              warmup_steps=warmup_steps, cosine_steps=max_steps if lr_schedule == "cosine" else None),
+            match=MatchLossConfig(weight=match_weight),
             bag=bag,
             dense_aux_weight=dense_aux_weight,
         )

@@ -35,6 +35,7 @@ from dvlo.train.config import resolve_config
 from dvlo.train.logger import RunLogger
 from dvlo.train.loop import EpochLoop
 from dvlo.train.sampler import EpochSampler
+from dvlo.train.schedule import warmup_cosine
 from dvlo.train.state import load_state, rng_state, save_state, set_rng_state
 
 LEVELS = 5
@@ -92,20 +93,9 @@ def resolve_flow_config(spec: str) -> FlowNetConfig:
     return resolve_config(spec, PRESETS, FlowNetConfig.from_json, "flow network")
 
 
-def lr_factor(cfg: FlowOptimConfig, progress_epochs: float, total_epochs: int) -> float:
-    """Multiplier reaching 1 after the warm-up, then cosine towards lr_min (returned relative to 1)."""
-    if progress_epochs < cfg.warmup_epochs:
-        return max(progress_epochs / cfg.warmup_epochs, 1e-3)
-    span = max(total_epochs - cfg.warmup_epochs, 1e-9)
-    t = min((progress_epochs - cfg.warmup_epochs) / span, 1.0)
-    return 0.5 * (1.0 + math.cos(math.pi * t))
-
-
 def lr_at(cfg: FlowOptimConfig, base: float, progress_epochs: float, total_epochs: int) -> float:
-    f = lr_factor(cfg, progress_epochs, total_epochs)
-    if progress_epochs < cfg.warmup_epochs:
-        return base * f
-    return cfg.lr_min + (base - cfg.lr_min) * f
+    """Linear warm-up over `warmup_epochs`, then a cosine towards lr_min at the last epoch."""
+    return warmup_cosine(base, cfg.lr_min, progress_epochs, cfg.warmup_epochs, total_epochs)
 
 
 # ------------------------------------------------------------------------------------------ augmentation

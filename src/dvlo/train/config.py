@@ -23,6 +23,12 @@ class OptimConfig(BaseModel):
     lr_decay: float = 0.7  # multiply the learning rate by this ...
     lr_step_epochs: int = 13  # ... every this many epochs (the code's schedule; the paper's text says 200k steps)
     lr_min: float = 1e-5  # floor
+    # Not the paper's (dvlo.train.schedule): "cosine" decays from lr to lr_min over `cosine_steps` optimiser steps
+    # (None: the run's epochs); `warmup_steps` of linear warm-up go first with either schedule. A run warm-started
+    # with `--init` has a fresh Adam, whose first steps at the full rate are its largest.
+    schedule: Literal["step", "cosine"] = "step"
+    warmup_steps: int = Field(0, ge=0)
+    cosine_steps: int | None = Field(None, ge=1)
     grad_clip: float | None = None  # max gradient norm; None = no clipping, as the paper
 
 

@@ -50,9 +50,6 @@ class EpochLoop(ABC):
     def _lr_fields(self) -> dict[str, float]:
         """The learning rates to log."""
 
-    def _start_epoch(self) -> None:
-        """Before the epoch's first batch (e.g. an epoch-wise learning rate)."""
-
     def _close(self) -> None:
         self.logger.close()
 
@@ -63,7 +60,6 @@ class EpochLoop(ABC):
         stopped = None
         self.model.train()
         while self.epoch < cfg.epochs and stopped is None:
-            self._start_epoch()
             self.train_data.epoch = self.epoch
             self.sampler.set_epoch(self.epoch, start=self.step_in_epoch * cfg.batch_size)
             # A generator of its own: creating a loader must not draw from the global RNG, or a resumed run's

@@ -40,6 +40,7 @@ from dvlo.train.logger import RunLogger
 from dvlo.train.loop import EpochLoop
 from dvlo.train.match_loss import match_loss
 from dvlo.train.sampler import EpochSampler
+from dvlo.train.schedule import lr_at_step
 from dvlo.train.state import load_state, rng_state, save_state, set_rng_state
 
 LOG_FIELDS = ["epoch", "lr", "loss", "k_x", "k_q"] + [f"l{l}_{k}" for l in range(4) for k in "tq"] + [
@@ -49,12 +50,6 @@ LOG_FIELDS = ["epoch", "lr", "loss", "k_x", "k_q"] + [f"l{l}_{k}" for l in range
 def resolve_model_config(spec: str) -> DVLOConfig:
     """`paper`, `small`, or a JSON file of DVLOConfig fields."""
     return resolve_config(spec, PRESETS, DVLOConfig.from_json, "model")
-
-
-def lr_at_epoch(cfg: TrainConfig, epoch: int) -> float:
-    """lr · decay^(epoch // step), floored (spec §7)."""
-    o = cfg.optim
-    return max(o.lr * o.lr_decay ** (epoch // o.lr_step_epochs), o.lr_min)
 
 
 @dataclass
@@ -247,6 +242,8 @@ class Trainer(EpochLoop):
             return self._train_step(batch)
 
     def _train_step(self, batch: PairBatch) -> dict[str, float]:
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr_at_step(self.cfg, self.global_step, self.epoch, self.steps_per_epoch)
         batch = batch.to(self.device)
         match, dense = self.cfg.match.weight > 0, self.cfg.dense_aux_weight > 0
         out = self.ddp(batch.source, batch.target, return_levels=match or dense)
@@ -286,10 +283,6 @@ class Trainer(EpochLoop):
         stopped = self.run_epochs()
         return {"epoch": self.epoch, "global_step": self.global_step, "stopped": stopped,
                 "best_metric": self.best_metric, "best_score": None if math.isinf(self.best_score) else self.best_score}
-
-    def _start_epoch(self) -> None:
-        for group in self.optimizer.param_groups:
-            group["lr"] = lr_at_epoch(self.cfg, self.epoch)
 
     def _pairs_in(self, batch: PairBatch) -> int:
         return len(batch) * self.dist.world
