@@ -13,6 +13,9 @@ optimiser and DDP's all-reduce are all counted:
   inductor's on-disk cache makes a later round's compile shorter;
 - `denormals-1x1`: `eager-1x1` with DVLO_FLUSH_DENORMALS=0, the code as it ran before 2026-12-18 (denormal floats
   on the CPU's slow path). With `--init` a trained checkpoint, where they matter.
+- `cached-1x1`, `cached-ddp-2x1`: `eager-1x1` and `ddp-2x1` reading each frame's range image and resized image
+  from a `--frame-cache` (`dvlo.data.frame_cache`), filled before the first round, as a run's later epochs read
+  it. Not with `--base`.
 `--base REV` also runs every mode on another git revision (checked out into a temporary worktree, its `src` first on
 PYTHONPATH), before this checkout's in each round; the ratios are then to the base's `eager-1x1`.
 The modes run one after another, round after round (the host's drift falls on every mode alike). A mode's
@@ -50,6 +53,8 @@ MODES: dict[str, tuple[int, int, tuple[str, ...], dict[str, str]]] = {
     "compiled-1x1": (1, 1, ("--compile",), {}),
     "denormals-1x1": (1, 1, (), {"DVLO_FLUSH_DENORMALS": "0"}),  # as before 2026-12-18: denormals not flushed
 }
+CACHED = {"cached-1x1": "eager-1x1", "cached-ddp-2x1": "ddp-2x1"}  # mode -> the mode it is, with the frame cache
+MODES.update({mode: MODES[plain] for mode, plain in CACHED.items()})
 
 
 def logged_rates(log_csv: Path) -> tuple[list[float], float]:
@@ -66,7 +71,8 @@ def run_mode(mode: str, args: argparse.Namespace, out: Path, src: Path | None = 
     train = ["--data", str(args.data), "--train", args.train, "--val", args.val, "--config", args.config,
              "--batch-size", str(args.batch_size), "--max-steps", str(args.steps), "--log-every", str(args.log_every),
              "--workers", "1", "--threads", str(threads), "--no-augment", "--max-gap", "2", "--reverse-prob", "0.25",
-             "--out", str(out), *extra, *(["--init", str(args.init)] if args.init else [])]
+             "--out", str(out), *extra, *(["--init", str(args.init)] if args.init else []),
+             *(["--frame-cache", str(args.frame_cache)] if mode in CACHED else [])]
     if procs == 1:
         cmd = [str(BIN / "dvlo"), "train", *train]
     else:
@@ -83,6 +89,22 @@ def run_mode(mode: str, args: argparse.Namespace, out: Path, src: Path | None = 
     first_interval_s = args.log_every * args.batch_size * procs / rates[0]
     return {"pairs_per_s": steady, "intervals": rates, "wall_s": wall,
             "first_interval_s": first_interval_s}
+
+
+def fill_frame_cache(args: argparse.Namespace) -> None:
+    """Every training frame into `args.frame_cache`, as a run's first epoch leaves it."""
+    from dvlo.cli.train import parse_sequences
+    from dvlo.data.frame_cache import FrameCache
+    from dvlo.data.kitti import KittiOdometrySequence
+    from dvlo.train.trainer import resolve_model_config
+
+    t0 = time.monotonic()
+    cache = FrameCache(args.frame_cache, resolve_model_config(args.config))
+    for name in parse_sequences(args.train):
+        seq = KittiOdometrySequence(args.data, name)
+        for i in range(len(seq)):
+            cache.frame(seq, i)
+    print(f"frame cache filled in {time.monotonic() - t0:.0f} s", flush=True)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -105,6 +127,9 @@ def main(argv: list[str] | None = None) -> None:
     unknown = [m for m in modes if m not in MODES]
     if unknown:
         raise SystemExit(f"unknown mode(s) {unknown}; known: {', '.join(MODES)}")
+    cached = [m for m in modes if m in CACHED]
+    if cached and args.base:
+        raise SystemExit(f"{cached} need this checkout's --frame-cache: not with --base")
     import torch
 
     from dvlo.machine import cpu_name
@@ -115,6 +140,9 @@ def main(argv: list[str] | None = None) -> None:
         if base is not None:
             trees.insert(0, (f" @ {args.base}", base / "src"))
         labels = [mode + suffix for suffix, _ in trees for mode in modes]
+        if cached:
+            args.frame_cache = Path(tmp) / "frame-cache"
+            fill_frame_cache(args)
         for r in range(args.rounds):
             rounds.append({})
             for suffix, src in trees:

@@ -112,8 +112,11 @@ def test_static_training_step_gives_the_same_loss_and_gradients(real_frames):
         results.append((loss.detach(), [p.grad.clone() for p in model.parameters()]))
     (l0, g0), (l1, g1) = results
     torch.testing.assert_close(l1, l0, rtol=1e-5, atol=1e-6)
+    # Each gradient within 0.5 % of its norm: the two paths sum in different orders (every centre against the valid
+    # ones), and through BatchNorm's training statistics that reaches 0.06 % on the AMD EPYC host (0.01 % on the
+    # Intel Xeon); a centre masked wrongly moves a gradient by percents.
     for a, b in zip(g0, g1):
-        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-6)
+        assert (b - a).norm() <= 5e-3 * a.norm() + 1e-8, ((b - a).norm(), a.norm())
 
 
 def test_compiled_streaming_gives_the_eager_poses_without_recompiling(real_frames):

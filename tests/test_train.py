@@ -177,6 +177,73 @@ def test_range_images_made_by_the_loader_train_the_same(raw_root, one_thread):
     assert all(torch.equal(a, b) for a, b in zip(*grads))
 
 
+def test_a_frame_cache_gives_the_same_batches_and_gradients(raw_root, tmp_path, one_thread):
+    """`--frame-cache`: the batches collated from cached frames hold the same tensors, in the same layout, as those
+    made from the files (first when the cache is written, then read back), and train with the same loss and
+    gradients; a frame whose file changes is made again."""
+    import os
+
+    from dvlo.data.frame_cache import CachedPairs, FrameCache
+    from dvlo.data.kitti import KittiOdometrySequence
+    from dvlo.data.pairs import OdometryPairs, PairingConfig
+    from dvlo.model import DVLO
+    from dvlo.model.config import DVLOConfig
+    from dvlo.train.trainer import PairCollate
+
+    cfg = DVLOConfig.small()
+    pairs = OdometryPairs([KittiOdometrySequence(raw_root, "00")], None, seed=3,
+                          pairing=PairingConfig(max_gap=2, reverse_probability=0.5))
+    cached = CachedPairs(pairs, FrameCache(tmp_path / "cache", cfg))
+    cached.epoch = 1  # forwarded to the pairing's draws
+    assert pairs.epoch == 1
+    ks = (0, 2, 3, 4)
+    plain = PairCollate(cfg)([pairs[k] for k in ks])
+    written = PairCollate(cfg)([cached[k] for k in ks])
+    files = sorted((tmp_path / "cache").rglob("*.pt"))
+    assert len(files) == 5
+    read = PairCollate(cfg)([cached[k] for k in ks])
+
+    def same(a, b):
+        assert torch.equal(a.T_gt, b.T_gt)
+        for x, y in ((a.source, b.source), (a.target, b.target)):
+            for name in ("image", "image_hw", "P2", "Tr"):
+                assert torch.equal(getattr(x, name), getattr(y, name)), name
+            assert x.image.stride() == y.image.stride()  # channels-last, as the image branch runs
+            for name in ("xyz", "valid", "uv", "fusable"):
+                assert torch.equal(getattr(x.grid, name), getattr(y.grid, name)), name
+
+    same(plain, written)
+    same(plain, read)
+    torch.manual_seed(0)
+    model = DVLO(cfg).train()
+    grads = []
+    for b in (plain, read):
+        model.zero_grad()
+        torch.manual_seed(1)
+        loss, _ = model.compute_loss(model(b.source, b.target), b.T_gt)
+        loss.backward()
+        grads.append((loss.item(), [p.grad.clone() for p in model.parameters()]))
+    assert grads[0][0] == grads[1][0]
+    assert all(torch.equal(a, b) for a, b in zip(grads[0][1], grads[1][1]))
+    # a changed scan (here only its modification time) makes its entry again; the others are read back
+    seq = pairs.sequences[0]
+    before = {f: f.stat().st_mtime_ns for f in files}
+    os.utime(seq.scan_paths[2], ns=(1, 1))
+    cached[3], cached[4]
+    changed = [f for f in files if f.stat().st_mtime_ns != before[f]]
+    assert [f.name for f in changed] == ["000002.pt"], changed
+
+
+def test_a_frame_cache_run_trains_as_one_without(raw_root, tmp_path, run_cli, one_thread):
+    _train(run_cli, raw_root, tmp_path / "a", "--no-augment", "--max-gap", "2")
+    _train(run_cli, raw_root, tmp_path / "b", "--no-augment", "--max-gap", "2", "--frame-cache", tmp_path / "fc")
+    assert _losses(tmp_path / "a") == _losses(tmp_path / "b")
+    assert list((tmp_path / "fc").rglob("*.pt"))
+    r = run_cli("train", "--data", raw_root, "--train", "00", "--val", "01", "--config", "small",
+                "--out", tmp_path / "c", "--frame-cache", tmp_path / "fc")
+    assert_clean_error(r, "fc", "use it with --no-augment")
+
+
 def test_init_starts_from_a_checkpoints_weights(raw_root, tmp_path, run_cli, one_thread):
     from dvlo.checkpoint import read_checkpoint
     from dvlo.model import DVLO

@@ -92,6 +92,10 @@ def train_cmd(
     keep_epochs: bool = typer.Option(False, "--keep-epochs", help="Also keep each validated epoch's weights as "
                                      "epochs/epoch-NNN.pt (with --resume: from now on)."),
     log_every: int = typer.Option(10, "--log-every", min=1, help="Log (CSV, TensorBoard) every N steps."),
+    frame_cache: Path = typer.Option(None, "--frame-cache", help="Keep each training frame's range image and "
+                                     "resized image in this folder and read them back from the second epoch on "
+                                     "(with --no-augment; the same batches, a fraction of the loader's work; with "
+                                     "--resume: from now on)."),
     no_augment: bool = typer.Option(False, "--no-augment", help="Turn off the paper's rigid augmentation."),
     augment_prob: float = typer.Option(1.0, "--augment-prob", min=0.0, max=1.0,
                                        help="Fraction of pairs augmented (paper: 1; images are never augmented)."),
@@ -133,7 +137,7 @@ def train_cmd(
             batch_size=batch_size, workers=workers, threads=threads, seed=seed, compile=compile_step,
             init=None if init is None else str(init), max_steps=max_steps, max_minutes=max_minutes,
             checkpoint_every_steps=checkpoint_every, log_every_steps=log_every, select_by=select_by,
-            keep_epoch_checkpoints=keep_epochs,
+            keep_epoch_checkpoints=keep_epochs, frame_cache=None if frame_cache is None else str(frame_cache),
             augment=AugmentConfig(enabled=not no_augment, probability=augment_prob),
             pairing=PairingConfig(max_gap=max_gap, reverse_probability=reverse_prob),
             # the cosine's length is fixed here, so that a resumed run with another step budget keeps its schedule
@@ -147,7 +151,8 @@ def train_cmd(
         cfg = cfg.model_copy(update={"max_steps": max_steps, "max_minutes": max_minutes,
                                      "threads": threads if threads is not None else cfg.threads,
                                      "data": str(data) if data is not None else cfg.data,
-                                     "keep_epoch_checkpoints": keep_epochs or cfg.keep_epoch_checkpoints})
+                                     "keep_epoch_checkpoints": keep_epochs or cfg.keep_epoch_checkpoints,
+                                     "frame_cache": str(frame_cache) if frame_cache is not None else cfg.frame_cache})
     writable_dir(out)
     trainer = Trainer(cfg, out, resume=resume, device=device)
     if trainer.dist.is_main:

@@ -147,8 +147,7 @@ def batch_frames(
     valid = torch.arange(points.shape[1])[None] < lengths[:, None]  # [B, N]
     calibs = [calibs] * B if isinstance(calibs, Calib) else list(calibs)
     s = config.image_scale
-    P2 = torch.as_tensor(np.stack([scaled_projection(c.P2, s) for c in calibs]), dtype=torch.float32)  # [B, 3, 4]
-    Tr = torch.as_tensor(np.stack([c.Tr for c in calibs]), dtype=torch.float32)  # [B, 4, 4]
+    P2, Tr = camera_tensors(calibs, config)  # [B, 3, 4], [B, 4, 4]
     Hp, Wp = config.image_hw
     image = None
     hw = torch.tensor([[Hp, Wp]] * B, dtype=torch.float32)
@@ -168,6 +167,55 @@ def batch_frames(
     if range_image:
         frames = replace(frames, grid=range_image_inputs(frames, config))
     return frames.to(device)
+
+
+@dataclass
+class CachedFrame:
+    """One frame's share of a `FrameBatch` made with its range image, without the scan: what the model reads of
+    it when the batch carries its grid (`dvlo.data.frame_cache`)."""
+
+    image: Tensor | None  # [3, Hp, Wp] resized, normalised and padded; None for lidar-only
+    image_hw: Tensor  # [2]
+    xyz: Tensor  # [3, H, W]
+    valid: Tensor  # [H, W]
+    uv: Tensor  # [H, W, 2]
+    fusable: Tensor  # [H, W]
+
+    @classmethod
+    def of(cls, batch: FrameBatch, b: int) -> "CachedFrame":
+        g = batch.grid
+        image = None if batch.image is None else batch.image[b].contiguous()
+        return cls(image, batch.image_hw[b].clone(), g.xyz[b].clone(), g.valid[b].clone(), g.uv[b].clone(),
+                   g.fusable[b].clone())
+
+    def as_dict(self) -> dict[str, Tensor | None]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+def stack_cached_frames(frames: Sequence[CachedFrame], calibs: Sequence[Calib], config: DVLOConfig,
+                        aug: Tensor | np.ndarray | None = None) -> FrameBatch:
+    """`batch_frames(..., range_image=True)` of frames made one by one: the same tensors, in the same memory layout
+    (the image channels-last), but for the scans, which the model does not read when the grid is given: `points`
+    is one invalid dummy point per frame."""
+    B = len(frames)
+    P2, Tr = camera_tensors(calibs, config)
+    image = None
+    if frames[0].image is not None:
+        image = torch.zeros(B, *config.image_hw, 3).permute(0, 3, 1, 2)  # channels-last, as in batch_frames
+        for b, f in enumerate(frames):
+            image[b] = f.image
+    grid = GridInputs(*(torch.stack([getattr(f, name) for f in frames]) for name in ("xyz", "valid", "uv", "fusable")))
+    aug_t = None if aug is None else torch.as_tensor(np.asarray(aug), dtype=torch.float32)
+    return FrameBatch(torch.zeros(B, 1, 3), torch.zeros(B, 1, dtype=torch.bool), image,
+                      torch.stack([f.image_hw for f in frames]), P2, Tr, aug_t, grid)
+
+
+def camera_tensors(calibs: Sequence[Calib], config: DVLOConfig) -> tuple[Tensor, Tensor]:
+    """Each frame's P2, scaled to the resized image, `[B, 3, 4]`, and Tr `[B, 4, 4]`."""
+    s = config.image_scale
+    P2 = torch.as_tensor(np.stack([scaled_projection(c.P2, s) for c in calibs]), dtype=torch.float32)
+    Tr = torch.as_tensor(np.stack([c.Tr for c in calibs]), dtype=torch.float32)
+    return P2, Tr
 
 
 def range_image_inputs(frame: FrameBatch, config: DVLOConfig) -> GridInputs:
@@ -194,4 +242,5 @@ def range_image_inputs(frame: FrameBatch, config: DVLOConfig) -> GridInputs:
     return GridInputs(xyz, grid_valid, uv.reshape(B, H, W, 2), fusable.view(B, H, W))
 
 
-__all__ = ["FrameBatch", "GridInputs", "batch_frames", "crop_note", "normalise_image", "range_image_inputs"]
+__all__ = ["CachedFrame", "FrameBatch", "GridInputs", "batch_frames", "camera_tensors", "crop_note", "normalise_image",
+           "range_image_inputs", "stack_cached_frames"]

@@ -75,6 +75,9 @@ class TrainConfig(BaseModel):
     # value, not a DVLOConfig one: the network and its weights are the same either way, so a checkpoint trained with
     # it still loads as (and `--init`s) the paper config; config.json and the checkpoints' `extra` record it.
     dense_aux_weight: float = Field(0.0, ge=0.0)
+    # A folder for each training frame's loader work (`dvlo.data.frame_cache`; augmentation off only): the same
+    # batches, bit for bit, at a fraction of the loader's time after the first epoch. None: no cache.
+    frame_cache: str | None = None
     max_steps: int | None = None  # stop after this many optimiser steps in total (CPU budgets)
     max_minutes: float | None = None  # stop cleanly, with a checkpoint, after this much wall time
     checkpoint_every_steps: int | None = None  # also save mid-epoch, so a killed run resumes near where it was

@@ -27,12 +27,14 @@ from tqdm import tqdm
 
 from dvlo.compiled import compile_static
 from dvlo.data.bag import is_bag, open_sequence
+from dvlo.data.frame_cache import CachedPair, CachedPairs, FrameCache
+from dvlo.data.kitti import KittiOdometrySequence
 from dvlo.data.pairs import OdometryPairs, PairSample
 from dvlo.errors import DvloInputError
 from dvlo.fileio import write_text_atomic
 from dvlo.machine import denormals_flushed
 from dvlo.model.config import PRESETS, DVLOConfig
-from dvlo.model.inputs import FrameBatch, batch_frames
+from dvlo.model.inputs import FrameBatch, batch_frames, stack_cached_frames
 from dvlo.train.config import TrainConfig, resolve_config
 from dvlo.train.dense_loss import dense_loss
 from dvlo.train.distributed import DistInfo, barrier, device_for, init_distributed, shutdown
@@ -76,14 +78,17 @@ class PairCollate:
     def __init__(self, model_cfg: DVLOConfig) -> None:
         self.model_cfg = model_cfg
 
-    def __call__(self, samples: list[PairSample]) -> PairBatch:
+    def __call__(self, samples: list[PairSample] | list[CachedPair]) -> PairBatch:
         calibs = [s.calib for s in samples]
+        T_gt = torch.as_tensor(np.stack([s.T_gt for s in samples]), dtype=torch.float32)
+        if isinstance(samples[0], CachedPair):  # `--frame-cache`: the frames' inputs made once, read back
+            return PairBatch(*(stack_cached_frames([getattr(s, name) for s in samples], calibs, self.model_cfg)
+                               for name in ("frame1", "frame2")), T_gt)
 
         def frames(xyz: str, image: str, aug: str) -> FrameBatch:
             return batch_frames([getattr(s, xyz) for s in samples], [getattr(s, image) for s in samples], calibs,
                                 self.model_cfg, aug=np.stack([getattr(s, aug) for s in samples]), range_image=True)
 
-        T_gt = torch.as_tensor(np.stack([s.T_gt for s in samples]), dtype=torch.float32)
         return PairBatch(frames("xyz1", "image1", "aug1"), frames("xyz2", "image2", "aug2"), T_gt)
 
 
@@ -152,6 +157,14 @@ class Trainer(EpochLoop):
             raise DvloInputError(Path(cfg.data), f"sequences {sorted(overlap)} are in both --train and --val")
         self.show_progress = progress and self.dist.is_main
         self.train_data = OdometryPairs(train_seqs, cfg.augment, seed=cfg.seed, pairing=cfg.pairing)
+        if cfg.frame_cache is not None:
+            if self.train_data.augment is not None:
+                raise DvloInputError(Path(cfg.frame_cache), "the frame cache holds un-augmented frames: use it "
+                                                            "with --no-augment")
+            if not all(isinstance(s, KittiOdometrySequence) for s in train_seqs):
+                raise DvloInputError(Path(cfg.frame_cache), "the frame cache keys frames by their files: it needs "
+                                                            "sequences in the KITTI layout, not bags")
+            self.train_data = CachedPairs(self.train_data, FrameCache(cfg.frame_cache, self.model_cfg))
         self.collate = PairCollate(self.model_cfg)
         self.sampler = EpochSampler(len(self.train_data), cfg.seed, self.dist.rank, self.dist.world)
         self.steps_per_epoch = len(self.sampler) // cfg.batch_size
