@@ -15,7 +15,7 @@ optimiser and DDP's all-reduce are all counted:
   on the CPU's slow path). With `--init` a trained checkpoint, where they matter.
 - `cached-1x1`, `cached-ddp-2x1`: `eager-1x1` and `ddp-2x1` reading each frame's range image and resized image
   from a `--frame-cache` (`dvlo.data.frame_cache`), filled before the first round, as a run's later epochs read
-  it. Not with `--base`.
+  it. With `--base` they run on this checkout only (the base revision may not have the cache).
 `--base REV` also runs every mode on another git revision (checked out into a temporary worktree, its `src` first on
 PYTHONPATH), before this checkout's in each round; the ratios are then to the base's `eager-1x1`.
 The modes run one after another, round after round (the host's drift falls on every mode alike). A mode's
@@ -128,8 +128,6 @@ def main(argv: list[str] | None = None) -> None:
     if unknown:
         raise SystemExit(f"unknown mode(s) {unknown}; known: {', '.join(MODES)}")
     cached = [m for m in modes if m in CACHED]
-    if cached and args.base:
-        raise SystemExit(f"{cached} need this checkout's --frame-cache: not with --base")
     import torch
 
     from dvlo.machine import cpu_name
@@ -139,19 +137,19 @@ def main(argv: list[str] | None = None) -> None:
         trees: list[tuple[str, Path | None]] = [("", None)]  # (label suffix, src of the dvlo package)
         if base is not None:
             trees.insert(0, (f" @ {args.base}", base / "src"))
-        labels = [mode + suffix for suffix, _ in trees for mode in modes]
+        runs = [(suffix, src, mode) for suffix, src in trees for mode in modes if src is None or mode not in CACHED]
+        labels = [mode + suffix for suffix, _, mode in runs]
         if cached:
             args.frame_cache = Path(tmp) / "frame-cache"
             fill_frame_cache(args)
         for r in range(args.rounds):
             rounds.append({})
-            for suffix, src in trees:
-                for mode in modes:
-                    out = Path(tmp) / f"{mode}-{r}"
-                    rounds[-1][mode + suffix] = run_mode(mode, args, out, src)
-                    shutil.rmtree(out, ignore_errors=True)
-                    print(f"round {r + 1}: {mode + suffix} {rounds[-1][mode + suffix]['pairs_per_s']:.2f} pairs/s",
-                          flush=True)
+            for suffix, src, mode in runs:
+                out = Path(tmp) / f"{mode}-{r}"
+                rounds[-1][mode + suffix] = run_mode(mode, args, out, src)
+                shutil.rmtree(out, ignore_errors=True)
+                print(f"round {r + 1}: {mode + suffix} {rounds[-1][mode + suffix]['pairs_per_s']:.2f} pairs/s",
+                      flush=True)
     base = ("eager-1x1" if "eager-1x1" in modes else modes[0]) + trees[0][0]
     rows = []
     for mode in labels:
