@@ -232,6 +232,11 @@ def test_a_frame_cache_gives_the_same_batches_and_gradients(raw_root, tmp_path, 
     cached[3], cached[4]
     changed = [f for f in files if f.stat().st_mtime_ns != before[f]]
     assert [f.name for f in changed] == ["000002.pt"], changed
+    # so does every frame of a sequence whose calibration changes
+    os.utime(seq.dir / "calib.txt", ns=(2, 2))
+    cached[0]
+    _, i, j = pairs.frames(0)
+    assert all(f.stat().st_mtime_ns != before[f] for f in files if f.name in (f"{i:06d}.pt", f"{j:06d}.pt"))
 
 
 def test_a_frame_cache_run_trains_as_one_without(raw_root, tmp_path, run_cli, one_thread):

@@ -10,7 +10,8 @@ reads and a stack, and the core is free for a second DDP process.
 
 The cached tensors are those `batch_frames(..., range_image=True)` makes for the frame, so a cached batch trains
 bit for bit as an uncached one (tests/test_frame_cache.py). An entry is keyed by the model config's input fields and
-the frame's files, and remade when a file's size or modification time changes.
+the frame's files (its scan, its image and the sequence's calib.txt), and remade when one's size or
+modification time changes.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -60,12 +62,12 @@ class FrameCache:
 
     def frame(self, seq: KittiOdometrySequence, i: int) -> CachedFrame:
         path = self.path(seq, i)
-        stamp = _stamp(seq.scan_paths[i]) + _stamp(seq.image_paths[i])
+        stamp = _stamp(seq.scan_paths[i]) + _stamp(seq.image_paths[i]) + _stamp(seq.dir / "calib.txt")
         try:
             entry = torch.load(path, weights_only=True)
             if entry["stamp"] == stamp:
                 return CachedFrame(**entry["frame"])
-        except (OSError, EOFError, RuntimeError, KeyError, TypeError):  # missing, partly written or stale: remake
+        except (OSError, EOFError, RuntimeError, KeyError, TypeError, pickle.UnpicklingError):  # missing or damaged
             pass
         fb = batch_frames([seq.scan(i)], [seq.image(i)], seq.calib, self.config, range_image=True)
         frame = CachedFrame.of(fb, 0)
