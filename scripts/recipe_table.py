@@ -42,8 +42,13 @@ def read_run(folder: Path) -> dict:
 
 def recipe(cfg: dict) -> str:
     """What a run's config sets, in a few words."""
-    aug = cfg["augment"]
-    parts = [f"lr {cfg['optim']['lr']:g} ×{cfg['optim']['lr_decay']:g}/{cfg['optim']['lr_step_epochs']} ep",
+    aug, o = cfg["augment"], cfg["optim"]
+    warmup = f", warm-up {o['warmup_steps']} steps" if o.get("warmup_steps") else ""
+    if o.get("schedule", "step") == "cosine":
+        schedule = f"lr {o['lr']:g} cosine to {o['lr_min']:g} at step {o.get('cosine_steps') or 'the end'}"
+    else:
+        schedule = f"lr {o['lr']:g} ×{o['lr_decay']:g}/{o['lr_step_epochs']} ep"
+    parts = [schedule + warmup,
              "no augmentation" if not aug["enabled"] else
              ("paper augmentation" if aug.get("probability", 1.0) >= 1 else f"augmentation p {aug['probability']:g}")]
     pairing = cfg.get("pairing") or {}

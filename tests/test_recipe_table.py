@@ -33,3 +33,12 @@ def test_budget_and_best_epochs_from_the_log(tmp_path):
     assert later[3:6] == ["2000", "16,000", "1.7"]
     assert later[7] == "5.00 (1)" and later[8] == "0.100 / 0.100 (2) |"
     assert rows[0].split(" | ")[8] == "- |"  # no RPE logged before run 20
+
+
+def test_the_schedule_is_named():
+    base = {"augment": {"enabled": False}, "train": ["00"]}
+    step = rt.recipe({**base, "optim": {"lr": 2e-4, "lr_decay": 0.7, "lr_step_epochs": 4}})
+    assert step.startswith("lr 0.0002 ×0.7/4 ep, no augmentation")
+    cosine = rt.recipe({**base, "optim": {"lr": 5e-5, "lr_min": 1e-6, "lr_decay": 0.7, "lr_step_epochs": 13,
+                                          "schedule": "cosine", "warmup_steps": 300, "cosine_steps": 9560}})
+    assert cosine.startswith("lr 5e-05 cosine to 1e-06 at step 9560, warm-up 300 steps, no augmentation"), cosine
