@@ -9,7 +9,7 @@ training process the loader takes a core of its own. Read back from the cache, a
 reads and a stack, and the core is free for a second DDP process.
 
 The cached tensors are those `batch_frames(..., range_image=True)` makes for the frame, so a cached batch trains
-bit for bit as an uncached one (tests/test_frame_cache.py). An entry is keyed by the model config's input fields and
+bit for bit as an uncached one (tests/test_train.py). An entry is keyed by the model config's input fields and
 the frame's files (its scan, its image and the sequence's calib.txt), and remade when one's size or
 modification time changes.
 """
@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from dvlo.data.calib import Calib
 from dvlo.data.kitti import KittiOdometrySequence
 from dvlo.data.pairs import OdometryPairs
 from dvlo.model.config import DVLOConfig
@@ -84,7 +85,7 @@ class CachedPair:
 
     frame1: CachedFrame  # frame i (f1, source)
     frame2: CachedFrame  # frame i−1 (f2, target)
-    calib: object  # the sequence's Calib
+    calib: Calib  # the sequence's
     T_gt: np.ndarray  # [4, 4] float64, maps f1 points into f2's frame
 
 

@@ -192,11 +192,10 @@ class CachedFrame:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
-def stack_cached_frames(frames: Sequence[CachedFrame], calibs: Sequence[Calib], config: DVLOConfig,
-                        aug: Tensor | np.ndarray | None = None) -> FrameBatch:
-    """`batch_frames(..., range_image=True)` of frames made one by one: the same tensors, in the same memory layout
-    (the image channels-last), but for the scans, which the model does not read when the grid is given: `points`
-    is one invalid dummy point per frame."""
+def stack_cached_frames(frames: Sequence[CachedFrame], calibs: Sequence[Calib], config: DVLOConfig) -> FrameBatch:
+    """`batch_frames(..., range_image=True)` of un-augmented frames made one by one: the same tensors, in the same
+    memory layout (the image channels-last), but for the scans, which the model does not read when the grid is
+    given: `points` is one invalid dummy point per frame."""
     B = len(frames)
     P2, Tr = camera_tensors(calibs, config)
     image = None
@@ -205,9 +204,8 @@ def stack_cached_frames(frames: Sequence[CachedFrame], calibs: Sequence[Calib], 
         for b, f in enumerate(frames):
             image[b] = f.image
     grid = GridInputs(*(torch.stack([getattr(f, name) for f in frames]) for name in ("xyz", "valid", "uv", "fusable")))
-    aug_t = None if aug is None else torch.as_tensor(np.asarray(aug), dtype=torch.float32)
     return FrameBatch(torch.zeros(B, 1, 3), torch.zeros(B, 1, dtype=torch.bool), image,
-                      torch.stack([f.image_hw for f in frames]), P2, Tr, aug_t, grid)
+                      torch.stack([f.image_hw for f in frames]), P2, Tr, None, grid)
 
 
 def camera_tensors(calibs: Sequence[Calib], config: DVLOConfig) -> tuple[Tensor, Tensor]:

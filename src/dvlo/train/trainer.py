@@ -73,7 +73,8 @@ class PairCollate:
     """`list[PairSample]` -> `PairBatch`: a DataLoader collate_fn, so that padding the scans, resizing and
     normalising the images and making the range images run in the loader process, beside the training step
     (profiled with the main process doing them: about 8 % of a small preset step for the images, 11-19 % for the
-    range images, `benchmarks/step_parts.py`). Frames of different N are padded by `batch_frames`."""
+    range images, `benchmarks/step_parts.py`). Frames of different N are padded by `batch_frames`. With a frame cache
+    (`dvlo.data.frame_cache`) the samples are `CachedPair`s, whose tensors are only stacked."""
 
     def __init__(self, model_cfg: DVLOConfig) -> None:
         self.model_cfg = model_cfg
