@@ -30,6 +30,7 @@ from torch import Tensor
 from dvlo.data.calib import Calib
 from dvlo.data.kitti import KittiOdometrySequence
 from dvlo.data.pairs import OdometryPairs
+from dvlo.errors import DvloInputError
 from dvlo.model.config import DVLOConfig
 from dvlo.model.inputs import CachedFrame, batch_frames
 
@@ -90,12 +91,16 @@ class CachedPair:
 
 
 class CachedPairs:
-    """`OdometryPairs` (without augmentation) whose frames are read from a `FrameCache`: the same pairs, in the
-    same order, with the same ground truth."""
+    """`OdometryPairs` (without augmentation, of KITTI-layout sequences) whose frames are read from a `FrameCache`:
+    the same pairs, in the same order, with the same ground truth."""
 
     def __init__(self, pairs: OdometryPairs, cache: FrameCache) -> None:
+        root = cache.dir.parent  # the folder the user named
         if pairs.augment is not None:
-            raise ValueError("the frame cache holds un-augmented frames: use it with the augmentation off")
+            raise DvloInputError(root, "the frame cache holds un-augmented frames: use it with --no-augment")
+        if not all(isinstance(s, KittiOdometrySequence) for s in pairs.sequences):
+            raise DvloInputError(root, "the frame cache keys frames by their files: it needs sequences in the KITTI "
+                                       "layout, not bags")
         self.pairs, self.cache = pairs, cache
 
     @property

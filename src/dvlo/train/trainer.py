@@ -28,7 +28,6 @@ from tqdm import tqdm
 from dvlo.compiled import compile_static
 from dvlo.data.bag import is_bag, open_sequence
 from dvlo.data.frame_cache import CachedPair, CachedPairs, FrameCache
-from dvlo.data.kitti import KittiOdometrySequence
 from dvlo.data.pairs import OdometryPairs, PairSample
 from dvlo.errors import DvloInputError
 from dvlo.fileio import write_text_atomic
@@ -159,12 +158,6 @@ class Trainer(EpochLoop):
         self.show_progress = progress and self.dist.is_main
         self.train_data = OdometryPairs(train_seqs, cfg.augment, seed=cfg.seed, pairing=cfg.pairing)
         if cfg.frame_cache is not None:
-            if self.train_data.augment is not None:
-                raise DvloInputError(Path(cfg.frame_cache), "the frame cache holds un-augmented frames: use it "
-                                                            "with --no-augment")
-            if not all(isinstance(s, KittiOdometrySequence) for s in train_seqs):
-                raise DvloInputError(Path(cfg.frame_cache), "the frame cache keys frames by their files: it needs "
-                                                            "sequences in the KITTI layout, not bags")
             self.train_data = CachedPairs(self.train_data, FrameCache(cfg.frame_cache, self.model_cfg))
         self.collate = PairCollate(self.model_cfg)
         self.sampler = EpochSampler(len(self.train_data), cfg.seed, self.dist.rank, self.dist.world)
