@@ -49,7 +49,7 @@ def test_resume_continues_exactly(raw_root, tmp_path, run_cli, one_thread):
     columns = log.read_text().splitlines()[0].count(",")
     with log.open("a") as f:
         f.write("4," + ",".join(["123.0"] * columns) + "\n")
-    _train(run_cli, raw_root, tmp_path / "b", "--resume")
+    _train(run_cli, raw_root, tmp_path / "b", "--resume", "--max-steps", "4")  # a new budget past the old one
     with log.open() as f:
         steps = [int(r["step"]) for r in csv.DictReader(f) if r["loss"]]
     assert steps == sorted(set(steps)), steps  # every training step once
@@ -75,7 +75,10 @@ def test_step_limit_on_an_epochs_last_step_still_validates_it(raw_root, tmp_path
     assert '"max_gap": 2' in (tmp_path / "c" / "config.json").read_text()
     assert _val_steps(tmp_path / "c") == [2]
     assert (tmp_path / "c" / "best.pt").is_file()
+    # A resumed run keeps the step limit it was started with (a killed cosine run must still end where planned)
     _train(run_cli, raw_root, tmp_path / "c", "--resume")
+    assert _val_steps(tmp_path / "c") == [2] and sorted(_losses(tmp_path / "c")) == [1, 2]
+    _train(run_cli, raw_root, tmp_path / "c", "--resume", "--max-steps", "4")
     assert _val_steps(tmp_path / "c") == [2, 4]
     assert sorted(_losses(tmp_path / "c")) == [1, 2, 3, 4]
 
@@ -96,7 +99,7 @@ def test_best_is_chosen_by_the_pooled_rpe_and_epochs_are_kept(raw_root, tmp_path
     state = load_state(run / "state.pt")
     save_state(run / "state.pt", {**state, "best_metric": "val_ate", "best_score": -1.0})
     first = read_checkpoint(run / "best.pt")["extra"]
-    r = _train(run_cli, raw_root, run, "--resume", "--epochs", "3")
+    r = _train(run_cli, raw_root, run, "--resume", "--epochs", "3", "--max-steps", "6")
     assert "best.pt was chosen by val_ate" in r.err and "selects by rpe" in r.err
     rows = _val_rows(run)
     assert [int(x["step"]) for x in rows] == [2, 4, 6]

@@ -142,7 +142,8 @@ def train_cmd(
     threads: int = typer.Option(None, "--threads", help="torch threads (default: torch's; 1 is fastest on 2 cores)."),
     seed: int = typer.Option(0, "--seed"),
     val_limit: int = typer.Option(200, "--val-limit", help="Validate on the first N validation pairs."),
-    max_steps: int = typer.Option(None, "--max-steps", help="Stop (with a checkpoint) after this many steps."),
+    max_steps: int = typer.Option(None, "--max-steps", help="Stop (with a checkpoint) after this many steps in total; "
+                                  "a resumed run keeps the limit it was started with unless given a new one."),
     max_minutes: float = typer.Option(None, "--max-minutes", help="Stop (with a checkpoint) after this long."),
     checkpoint_every: int = typer.Option(None, "--checkpoint-every", help="Also save every N steps."),
     no_augment: bool = typer.Option(False, "--no-augment", help="Turn off colour jitter and flips."),
@@ -170,7 +171,8 @@ def train_cmd(
             net_cfg = FlowNetConfig.from_dict(doc["model"])
         except (ValueError, KeyError, TypeError) as e:
             raise DvloInputError(saved, f"not a flow run config: {str(e).splitlines()[0]}") from None
-        cfg = cfg.model_copy(update={"max_steps": max_steps, "max_minutes": max_minutes})
+        cfg = cfg.model_copy(update={"max_steps": max_steps if max_steps is not None else cfg.max_steps,
+                                     "max_minutes": max_minutes})  # the step limit is the run's, the time this process's
     else:
         if data is None:
             raise DvloInputError(None, "--data is needed to start a run")

@@ -82,7 +82,8 @@ def train_cmd(
                                       "docs/performance-log.md)."),
     init: Path = typer.Option(None, "--init", help="Start from this checkpoint's weights (fresh optimiser and "
                               "schedule); its config must match --config."),
-    max_steps: int = typer.Option(None, "--max-steps", min=1, help="Stop (with a checkpoint) after this many steps."),
+    max_steps: int = typer.Option(None, "--max-steps", min=1, help="Stop (with a checkpoint) after this many steps in "
+                                 "total; a resumed run keeps the limit it was started with unless given a new one."),
     max_minutes: float = typer.Option(None, "--max-minutes", callback=positive_finite,
                                       help="Stop (with a checkpoint) after this long."),
     checkpoint_every: int = typer.Option(None, "--checkpoint-every", min=1, help="Also save every N steps."),
@@ -148,7 +149,10 @@ def train_cmd(
             dense_aux_weight=dense_aux_weight,
         )
     if resume:  # a resumed run may get a new time or step budget, and its data may have moved
-        cfg = cfg.model_copy(update={"max_steps": max_steps, "max_minutes": max_minutes,
+        # The step limit is the run's total (a cosine run's planned length), so it outlives a killed process; the
+        # time limit is this process's.
+        cfg = cfg.model_copy(update={"max_steps": max_steps if max_steps is not None else cfg.max_steps,
+                                     "max_minutes": max_minutes,
                                      "threads": threads if threads is not None else cfg.threads,
                                      "data": str(data) if data is not None else cfg.data,
                                      "keep_epoch_checkpoints": keep_epochs or cfg.keep_epoch_checkpoints,

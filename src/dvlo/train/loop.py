@@ -57,7 +57,8 @@ class EpochLoop(ABC):
     def run_epochs(self) -> str:
         """Train until the epochs or a budget run out -> why it stopped: 'epochs', 'max_steps' or 'max_minutes'."""
         cfg, start = self.cfg, time.monotonic()
-        stopped = None
+        # a run resumed at its step limit (which it keeps) has nothing left to do
+        stopped = "max_steps" if cfg.max_steps is not None and self.global_step >= cfg.max_steps else None
         self.model.train()
         while self.epoch < cfg.epochs and stopped is None:
             self.train_data.epoch = self.epoch
