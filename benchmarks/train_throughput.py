@@ -16,6 +16,8 @@ optimiser and DDP's all-reduce are all counted:
 - `cached-1x1`, `cached-ddp-2x1`: `eager-1x1` and `ddp-2x1` reading each frame's range image and resized image
   from a `--frame-cache` (`dvlo.data.frame_cache`), filled before the first round, as a run's later epochs read
   it. With `--base` they run on this checkout only (the base revision may not have the cache).
+- `cached-ddp-2x1-split`: `cached-ddp-2x1` with `--batch-size` split between the two processes, so that a step
+  takes as many pairs as one of `eager-1x1` (the recipe's batch; only BatchNorm's statistics see half of them).
 `--base REV` also runs every mode on another git revision (checked out into a temporary worktree, its `src` first on
 PYTHONPATH), before this checkout's in each round; the ratios are then to the base's `eager-1x1`.
 The modes run one after another, round after round (the host's drift falls on every mode alike). A mode's
@@ -54,6 +56,8 @@ MODES: dict[str, tuple[int, int, tuple[str, ...], dict[str, str]]] = {
     "denormals-1x1": (1, 1, (), {"DVLO_FLUSH_DENORMALS": "0"}),  # as before 2026-12-18: denormals not flushed
 }
 CACHED = {"cached-1x1": "eager-1x1", "cached-ddp-2x1": "ddp-2x1"}  # mode -> the mode it is, with the frame cache
+SPLIT = {"cached-ddp-2x1-split": "ddp-2x1"}  # mode -> the mode it is, cached and with the batch split
+CACHED.update(SPLIT)
 MODES.update({mode: MODES[plain] for mode, plain in CACHED.items()})
 
 
@@ -68,8 +72,9 @@ def run_mode(mode: str, args: argparse.Namespace, out: Path, src: Path | None = 
     """One `dvlo train` run of `mode` (with `src`: the dvlo package of another tree) -> its logged pairs/s
     intervals and wall times."""
     procs, threads, extra, extra_env = MODES[mode]
+    batch = args.batch_size // procs if mode in SPLIT else args.batch_size  # pairs per step and process
     train = ["--data", str(args.data), "--train", args.train, "--val", args.val, "--config", args.config,
-             "--batch-size", str(args.batch_size), "--max-steps", str(args.steps), "--log-every", str(args.log_every),
+             "--batch-size", str(batch), "--max-steps", str(args.steps), "--log-every", str(args.log_every),
              "--workers", "1", "--threads", str(threads), "--no-augment", "--max-gap", "2", "--reverse-prob", "0.25",
              "--out", str(out), *extra, *(["--init", str(args.init)] if args.init else []),
              *(["--frame-cache", str(args.frame_cache)] if mode in CACHED else [])]
@@ -86,7 +91,7 @@ def run_mode(mode: str, args: argparse.Namespace, out: Path, src: Path | None = 
     if done.returncode != 0:
         raise SystemExit(f"{mode} failed ({done.returncode}):\n{done.stderr[-2000:]}")
     rates, steady = logged_rates(out / "log.csv")
-    first_interval_s = args.log_every * args.batch_size * procs / rates[0]
+    first_interval_s = args.log_every * batch * procs / rates[0]
     return {"pairs_per_s": steady, "intervals": rates, "wall_s": wall,
             "first_interval_s": first_interval_s}
 
@@ -122,11 +127,15 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--modes", default=",".join(MODES))
     ap.add_argument("--base", help="also run every mode on this git revision, first in each round")
     ap.add_argument("--json", type=Path, help="also write the results here (timing.json-style)")
+    ap.add_argument("--frame-cache", type=Path, help="the cached modes' frame cache (filled where it lacks a frame); "
+                    "default: a temporary one")
     args = ap.parse_args(argv)
     modes = args.modes.split(",")
     unknown = [m for m in modes if m not in MODES]
     if unknown:
         raise SystemExit(f"unknown mode(s) {unknown}; known: {', '.join(MODES)}")
+    if any(m in SPLIT for m in modes) and args.batch_size % 2:
+        raise SystemExit(f"--batch-size {args.batch_size} cannot be split between two processes")
     cached = [m for m in modes if m in CACHED]
     import torch
 
@@ -140,7 +149,7 @@ def main(argv: list[str] | None = None) -> None:
         runs = [(suffix, src, mode) for suffix, src in trees for mode in modes if src is None or mode not in CACHED]
         labels = [mode + suffix for suffix, _, mode in runs]
         if cached:
-            args.frame_cache = Path(tmp) / "frame-cache"
+            args.frame_cache = args.frame_cache or Path(tmp) / "frame-cache"
             fill_frame_cache(args)
         for r in range(args.rounds):
             rounds.append({})
