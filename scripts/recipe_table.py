@@ -3,7 +3,7 @@
     .venv/bin/python scripts/recipe_table.py [training/small-sim]
 
 Each run folder holds the `config.json` and `log.csv` that `dvlo train` wrote. The budget is the run's logged steps,
-the pairs they saw (steps × batch) and the hours of training they took, summed from the logged pairs/s (the
+the pairs they saw (steps × batch × DDP processes) and the hours of training they took, summed from the logged pairs/s (the
 validation passes are not counted). The validation columns are the trainer's own: the mean t_rel over the run's
 validation sequences, and the pooled per-frame RPE where the log has it (from run 20 on). The validation sets and
 hosts differ between runs, so a row is comparable with the rows of the same validation set only; the model card and
@@ -18,30 +18,32 @@ import re
 import sys
 from pathlib import Path
 
-from dvlo.train.config import TrainConfig
+from dvlo.train.config import TrainConfig, run_processes
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def read_run(folder: Path) -> dict:
     """A run folder -> its config's recipe, its budget and its validation rows."""
-    cfg = json.loads((folder / "config.json").read_text())["train"]
+    config = json.loads((folder / "config.json").read_text())
+    cfg, per_step = config["train"], config["train"]["batch_size"] * run_processes(config)
     with open(folder / "log.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     hours, last = 0.0, 0
     for r in rows:
         if r.get("pairs_per_s"):
             step = int(r["step"])
-            hours += (step - last) * cfg["batch_size"] / float(r["pairs_per_s"]) / 3600
+            hours += (step - last) * per_step / float(r["pairs_per_s"]) / 3600
             last = step
     val = [(int(r["epoch"]), float(r["val_t_rel"]), r.get("val_rpe_t") or None, r.get("val_rpe_r") or None)
            for r in rows if r.get("val_t_rel")]
     steps = max(int(r["step"]) for r in rows)
-    return {"cfg": cfg, "steps": steps, "pairs": steps * cfg["batch_size"], "hours": hours, "val": val}
+    return {"cfg": cfg, "processes": run_processes(config), "steps": steps, "pairs": steps * per_step, "hours": hours,
+            "val": val}
 
 
-def recipe(cfg: dict) -> str:
-    """What a run's config sets, in a few words."""
+def recipe(cfg: dict, processes: int = 1) -> str:
+    """What a run's config sets, in a few words (the batch only where a step is not the paper's 8 pairs)."""
     aug, o = cfg["augment"], cfg["optim"]
     warmup = f", warm-up {o['warmup_steps']} steps" if o.get("warmup_steps") else ""
     if o.get("schedule", "step") == "cosine":
@@ -58,6 +60,9 @@ def recipe(cfg: dict) -> str:
         parts.append(f"match loss {cfg['match']['weight']:g}")
     if cfg.get("dense_aux_weight", 0) > 0:
         parts.append(f"dense loss {cfg['dense_aux_weight']:g}")
+    batch = cfg.get("batch_size", 8)
+    if batch * processes != 8:
+        parts.append(f"batch {batch * processes}" + (f" ({processes} processes of {batch})" if processes > 1 else ""))
     parts.append(f"{len(cfg['train'])} training sequences")
     return ", ".join(parts)
 
@@ -81,7 +86,7 @@ def table(root: Path) -> list[str]:
         per_deg = cfg.get("select_m_per_deg", TrainConfig.model_fields["select_m_per_deg"].default)
         rpe = min(with_rpe, key=lambda v: float(v[2]) + per_deg * float(v[3])) if with_rpe else None
         lines.append(" | ".join([
-            f"| `{folder.relative_to(root)}`", init, recipe(cfg), str(run["steps"]), f"{run['pairs']:,}",
+            f"| `{folder.relative_to(root)}`", init, recipe(cfg, run["processes"]), str(run["steps"]), f"{run['pairs']:,}",
             f"{run['hours']:.1f}", ",".join(cfg["val"]), f"{best[1]:.2f} ({best[0]})" if best else "-",
             f"{float(rpe[2]):.3f} / {float(rpe[3]):.3f} ({rpe[0]})" if rpe else "-"]) + " |")
     return lines

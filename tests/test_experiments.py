@@ -257,6 +257,18 @@ def test_viz_training_draws_runs_end_to_end(run_cli, tmp_path):
     assert_clean_error(run_cli("viz", "training", tmp_path / "c", "--out", tmp_path / "x.png"), "log.csv",
                        "no training log")
     assert not (tmp_path / "x.png").exists()
+    # --curves needs each run's config.json, and one --processes per run when given
+    assert_clean_error(run_cli("viz", "training", tmp_path / "a", "--curves", "--out", tmp_path / "x.png"), "a",
+                       "config.json")
+    for name in ("a", "b"):
+        (tmp_path / name / "config.json").write_text('{"train": {"batch_size": 8}}')
+    assert_clean_error(run_cli("viz", "training", tmp_path / "a", tmp_path / "b", "--curves", "--processes", "2",
+                               "--out", tmp_path / "x.png"), "b", "1 --processes for 2 run folders")
+    assert not (tmp_path / "x.png").exists()
+    r = run_cli("viz", "training", tmp_path / "a", tmp_path / "b", "--curves", "--processes", "1", "--processes", "2",
+                "--out", tmp_path / "curves.png")
+    assert r.code == 0, r.err
+    assert_real_plot(tmp_path / "curves.png")
 
 
 # --------------------------------------------------------------------------------------------------- ablations

@@ -9,12 +9,13 @@ from conftest import load_script
 rt = load_script("recipe_table")
 
 
-def _run(folder, lr, rows, init=None):
+def _run(folder, lr, rows, init=None, processes=None):
     folder.mkdir(parents=True)
     train = {"batch_size": 8, "train": ["00", "01"], "val": ["07"], "init": init,
              "augment": {"enabled": False}, "pairing": {"max_gap": 2, "reverse_probability": 0.25},
              "optim": {"lr": lr, "lr_decay": 0.7, "lr_step_epochs": 4}, "match": {"weight": 0.0}}
-    (folder / "config.json").write_text(json.dumps({"train": train, "model": {}}))
+    recorded = {} if processes is None else {"processes": processes}  # None: a folder from before the field
+    (folder / "config.json").write_text(json.dumps({"train": train, "model": {}, **recorded}))
     header = "step,epoch,pairs_per_s,val_t_rel,val_rpe_t,val_rpe_r"
     (folder / "log.csv").write_text("\n".join([header] + [",".join(map(str, r)) for r in rows]) + "\n")
 
@@ -33,6 +34,16 @@ def test_budget_and_best_epochs_from_the_log(tmp_path):
     assert later[3:6] == ["2000", "16,000", "1.7"]
     assert later[7] == "5.00 (1)" and later[8] == "0.100 / 0.100 (2) |"
     assert rows[0].split(" | ")[8] == "- |"  # no RPE logged before run 20
+
+
+def test_a_ddp_runs_pairs_count_every_process(tmp_path):
+    # 1000 steps of two processes of 8 pairs, at 16 pairs/s: 16,000 pairs in 1000 s
+    _run(tmp_path / "22-ddp", 1e-4, [(1000, 0, 16.0, "", "", ""), (1000, 1, "", 5.0, 0.2, 0.1)], processes=2)
+    row = rt.table(tmp_path)[2].split(" | ")
+    assert row[3:6] == ["1000", "16,000", "0.3"]
+    assert "batch 16 (2 processes of 8)" in row[2]
+    assert "batch" not in rt.recipe({"augment": {"enabled": False}, "train": ["00"], "batch_size": 8,
+                                     "optim": {"lr": 1e-4, "lr_decay": 0.7, "lr_step_epochs": 4}})
 
 
 def test_the_schedule_is_named():

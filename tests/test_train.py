@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import os
 import subprocess
 import sys
@@ -73,6 +74,7 @@ def test_step_limit_on_an_epochs_last_step_still_validates_it(raw_root, tmp_path
     # pairs (tests/test_pairs.py checks them), which the run folder records for the resumed run to read back.
     _train(run_cli, raw_root, tmp_path / "c", "--max-steps", "2", "--max-gap", "2", "--reverse-prob", "0.5")
     assert '"max_gap": 2' in (tmp_path / "c" / "config.json").read_text()
+    assert json.loads((tmp_path / "c" / "config.json").read_text())["processes"] == 1
     assert _val_steps(tmp_path / "c") == [2]
     assert (tmp_path / "c" / "best.pt").is_file()
     # A resumed run keeps the step limit it was started with (a killed cosine run must still end where planned)
@@ -284,6 +286,8 @@ def test_ddp_two_cpu_processes_hold_identical_weights(raw_root, tmp_path):
            str(REPO / "tests" / "ddp_worker.py"), str(raw_root), str(tmp_path)]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    # the run folder records the processes, so that its pairs (batch × processes a step) can be counted later
+    assert json.loads((tmp_path / "config.json").read_text())["processes"] == 2
     from dvlo.model import DVLO
     from dvlo.model.config import DVLOConfig
 

@@ -63,12 +63,14 @@ def training_cmd(
     out: Path = typer.Option(..., "--out", metavar="PNG", help="Output PNG."),
     title: str = typer.Option("", "--title"),
     curves: bool = typer.Option(False, "--curves", help="Instead: validation RPE and t_rel against the pairs seen "
-                                "and the training hours (one run folder, with its config.json)."),
-    processes: int = typer.Option(1, "--processes", min=1, help="With --curves: DDP processes of the run."),
+                                "and the training hours (run folders with their config.json; several are compared)."),
+    processes: list[int] = typer.Option([], "--processes", min=1, help="With --curves: DDP processes of each run, "
+                                        "once per run in order, for run folders whose config.json does not record "
+                                        "them (written before 2026-12-25; default: the recorded number, else 1)."),
 ) -> None:
     """The training curve: loss terms per level and validation t_rel / r_rel over the steps. Several runs, each
     started with --init from the one before, are drawn end to end with their boundaries marked. With --curves, the
-    learning curves of one run."""
+    learning curves of one run, or of several side by side."""
     from dvlo.viz.training_plots import plot_learning_curves, plot_training_log
 
     logs = [r / "log.csv" for r in runs]
@@ -76,9 +78,12 @@ def training_cmd(
         if not log.is_file():
             raise DvloInputError(log, "no training log here (is this a `dvlo train` run folder?)")
     if curves:
-        if len(runs) != 1 or not (runs[0] / "config.json").is_file():
-            raise DvloInputError(runs[0], "--curves takes one run folder with its config.json")
-        plot_learning_curves(runs[0], out, title=title, processes=processes)
+        for run in runs:
+            if not (run / "config.json").is_file():
+                raise DvloInputError(run, "--curves needs the run's config.json (is this a `dvlo train` run folder?)")
+        if processes and len(processes) != len(runs):
+            raise DvloInputError(runs[-1], f"{len(processes)} --processes for {len(runs)} run folders (give one per run)")
+        plot_learning_curves(runs, out, title=title, processes=processes or None)
     else:
         plot_training_log(logs, out, title=title, phase_names=[r.name for r in runs])
     typer.echo(f"wrote {out}")

@@ -102,3 +102,9 @@ def resolve_config(spec: str, presets: dict[str, Callable[[], Any]], from_json: 
     if not path.is_file():
         raise DvloInputError(path, f"not a preset ({', '.join(presets)}) and no such config file")
     return read_config_file(path, from_json, what)
+
+
+def run_processes(run_config: dict) -> int:
+    """A run folder's config.json (as a dict) -> the DDP processes it trained with; a step takes batch_size × them
+    pairs. 1 where the folder does not record them (written before 2026-12-25)."""
+    return int(run_config.get("processes", 1))

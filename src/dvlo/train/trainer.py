@@ -3,7 +3,7 @@ scene-flow trainer, dvlo.train.loop) with logging, validation on the validation 
 checkpoints that resume exactly.
 
 Run folder:
-    runs/NAME/config.json   TrainConfig + DVLOConfig as used
+    runs/NAME/config.json   TrainConfig + DVLOConfig as used, and the DDP processes (a step's pairs: batch × them)
     runs/NAME/state.pt      everything to resume (overwritten; small enough to commit)
     runs/NAME/last.pt       deployable checkpoint of the newest weights (dvlo.checkpoint format)
     runs/NAME/best.pt       ... of the epoch with the best validation score (`selection_score`; never chosen on
@@ -197,7 +197,8 @@ class Trainer(EpochLoop):
         elif self.dist.is_main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             write_text_atomic(self.run_dir / "config.json", json.dumps(
-                {"train": cfg.model_dump(mode="json"), "model": self.model_cfg.to_dict()}, indent=2) + "\n")
+                {"train": cfg.model_dump(mode="json"), "model": self.model_cfg.to_dict(), "processes": self.dist.world},
+                indent=2) + "\n")
 
     # ---- state -----------------------------------------------------------------------------------------------
     def _state(self) -> dict:

@@ -7,6 +7,7 @@ import csv
 from pathlib import Path
 
 from dvlo.fileio import atomic_path
+from dvlo.train.config import run_processes
 
 
 def _column(rows: list[dict], key: str) -> tuple[list[float], list[float]]:
@@ -65,43 +66,64 @@ def plot_training_log(log_csvs: str | Path | list[str | Path], out_png: str | Pa
         fig.savefig(tmp, dpi=100)
 
 
-def plot_learning_curves(run_dir: str | Path, out_png: str | Path, title: str = "", processes: int = 1) -> None:
-    """Validation against training effort, for one `dvlo train` run folder: the pooled per-frame RPE and the mean
-    t_rel against the pairs seen (left) and against the training wall time (right, the sum of the logged intervals:
-    validation time left out). Pairs per step = batch size × `processes` (config.json has no DDP world size)."""
+def _validation_curve(run_dir: Path, processes: int | None = None) -> dict[str, list[float]]:
+    """One run folder's validation rows against its effort: pairs seen (thousands), training hours (the sum of the
+    logged intervals: validation time left out), pooled RPE m and mean t_rel %. `processes` overrides the run's
+    recorded DDP processes."""
     import json
 
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    run_dir = Path(run_dir)
-    train = json.loads((run_dir / "config.json").read_text())["train"]
-    per_step = train["batch_size"] * processes
+    config = json.loads((run_dir / "config.json").read_text())
+    per_step = config["train"]["batch_size"] * (processes or run_processes(config))
     with (run_dir / "log.csv").open(newline="") as f:
         rows = [r for r in csv.DictReader(f) if r.get("step")]
-    hours, last_step, clock = {}, 0, 0.0  # step -> training hours up to it
+    curve: dict[str, list[float]] = {"kpairs": [], "hours": [], "rpe": [], "t_rel": []}
+    last_step, clock = 0, 0.0
     for r in rows:
         step = int(float(r["step"]))
         if r.get("pairs_per_s"):  # the interval since the last logged rate
             clock += (step - last_step) * per_step / float(r["pairs_per_s"]) / 3600.0
             last_step = step
-        hours[step] = clock
+        if r.get("val_rpe_t") or r.get("val_t_rel"):
+            curve["kpairs"].append(step * per_step / 1000.0)
+            curve["hours"].append(clock)
+            curve["rpe"].append(float(r["val_rpe_t"]) if r.get("val_rpe_t") else float("nan"))
+            curve["t_rel"].append(float(r["val_t_rel"]) if r.get("val_t_rel") else float("nan"))
+    return curve
+
+
+def plot_learning_curves(run_dirs: list[str | Path], out_png: str | Path, title: str = "",
+                         processes: list[int] | None = None) -> None:
+    """Validation against training effort, for `dvlo train` run folders: the pooled per-frame RPE (solid) and the
+    mean t_rel (dashed) against the pairs seen (left) and against the training wall time (right). Pairs per step =
+    batch size × the run's DDP processes (from its config.json, or `processes`, one per run, for folders written
+    before config.json recorded them). One run: RPE green, t_rel red; several, to compare them at equal budgets:
+    one colour per run."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    import json
+
+    runs = [Path(r) for r in run_dirs]
+    if processes is not None and len(processes) != len(runs):
+        raise ValueError(f"{len(processes)} process counts for {len(runs)} runs")
+    procs = processes or [run_processes(json.loads((r / "config.json").read_text())) for r in runs]
+    curves = [_validation_curve(r, n) for r, n in zip(runs, procs)]
+    one = len(runs) == 1
     fig = Figure(figsize=(12, 4.2), layout="constrained")
     FigureCanvasAgg(fig)
-    for ax, xlabel, x_of in zip(fig.subplots(1, 2), (f"pairs seen (×1000, {per_step} a step)", "training hours"),
-                                (lambda s: s * per_step / 1000.0, lambda s: hours[s])):
-        val = [r for r in rows if r.get("val_rpe_t") or r.get("val_t_rel")]
-        xs = [x_of(int(float(r["step"]))) for r in val]
-        rpe = [float(r["val_rpe_t"]) if r.get("val_rpe_t") else float("nan") for r in val]
-        t_rel = [float(r["val_t_rel"]) if r.get("val_t_rel") else float("nan") for r in val]
-        ax.plot(xs, rpe, "o-", color="tab:green", label="validation RPE (pooled per-frame, m)")
-        ax.set_ylabel("RPE, m", color="tab:green")
+    for ax, key, xlabel in zip(fig.subplots(1, 2), ("kpairs", "hours"), ("pairs seen (×1000)", "training hours")):
+        twin = ax.twinx()
+        for i, (run, n, c) in enumerate(zip(runs, procs, curves)):
+            rpe_colour, t_colour = ("tab:green", "tab:red") if one else (f"C{i}", f"C{i}")
+            name = "" if one else f"{run.name} ({n} process{'es' if n > 1 else ''}): "
+            ax.plot(c[key], c["rpe"], "o-", color=rpe_colour, label=f"{name}validation RPE (pooled per-frame, m)")
+            twin.plot(c[key], c["t_rel"], "s--", color=t_colour, alpha=1.0 if one else 0.5,
+                      label=f"{name}validation t_rel %")
+        ax.set_ylabel("RPE, m (solid)", color="tab:green" if one else "black")
+        twin.set_ylabel("t_rel % (dashed)", color="tab:red" if one else "black")
         ax.set_xlabel(xlabel)
         ax.grid(alpha=0.3)
-        twin = ax.twinx()
-        twin.plot(xs, t_rel, "s--", color="tab:red", label="validation t_rel %")
-        twin.set_ylabel("t_rel %", color="tab:red")
-        ax.legend(handles=ax.get_lines() + twin.get_lines(), fontsize=8, loc="upper right")
+        ax.legend(handles=ax.get_lines() + twin.get_lines(), fontsize=7, loc="upper right")
     if title:
         fig.suptitle(title)
     with atomic_path(out_png) as tmp:
