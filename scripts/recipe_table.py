@@ -3,11 +3,11 @@
     .venv/bin/python scripts/recipe_table.py [training/small-sim]
 
 Each run folder holds the `config.json` and `log.csv` that `dvlo train` wrote. The budget is the run's logged steps,
-the pairs they saw (steps × batch × DDP processes) and the hours of training they took, summed from the logged pairs/s (the
-validation passes are not counted). The validation columns are the trainer's own: the mean t_rel over the run's
-validation sequences, and the pooled per-frame RPE where the log has it (from run 20 on). The validation sets and
-hosts differ between runs, so a row is comparable with the rows of the same validation set only; the model card and
-the training log give the paired comparisons that chose the shipped weights.
+the pairs they saw (steps × batch × DDP processes) and the hours of training they took, summed from the logged
+pairs/s (the validation passes are not counted). The validation columns are the trainer's own: the mean t_rel over
+the run's validation sequences, and the pooled per-frame RPE where the log has it (from run 20 on). The validation
+sets and hosts differ between runs, so a row is comparable with the rows of the same validation set only; the model
+card and the training log give the paired comparisons that chose the shipped weights.
 """
 
 from __future__ import annotations
@@ -86,8 +86,9 @@ def table(root: Path) -> list[str]:
         per_deg = cfg.get("select_m_per_deg", TrainConfig.model_fields["select_m_per_deg"].default)
         rpe = min(with_rpe, key=lambda v: float(v[2]) + per_deg * float(v[3])) if with_rpe else None
         lines.append(" | ".join([
-            f"| `{folder.relative_to(root)}`", init, recipe(cfg, run["processes"]), str(run["steps"]), f"{run['pairs']:,}",
-            f"{run['hours']:.1f}", ",".join(cfg["val"]), f"{best[1]:.2f} ({best[0]})" if best else "-",
+            f"| `{folder.relative_to(root)}`", init, recipe(cfg, run["processes"]), str(run["steps"]),
+            f"{run['pairs']:,}", f"{run['hours']:.1f}", ",".join(cfg["val"]),
+            f"{best[1]:.2f} ({best[0]})" if best else "-",
             f"{float(rpe[2]):.3f} / {float(rpe[3]):.3f} ({rpe[0]})" if rpe else "-"]) + " |")
     return lines
 

@@ -171,8 +171,9 @@ def train_cmd(
             net_cfg = FlowNetConfig.from_dict(doc["model"])
         except (ValueError, KeyError, TypeError) as e:
             raise DvloInputError(saved, f"not a flow run config: {str(e).splitlines()[0]}") from None
+        # the step limit is the run's total, the time limit this process's
         cfg = cfg.model_copy(update={"max_steps": max_steps if max_steps is not None else cfg.max_steps,
-                                     "max_minutes": max_minutes})  # the step limit is the run's, the time this process's
+                                     "max_minutes": max_minutes})
     else:
         if data is None:
             raise DvloInputError(None, "--data is needed to start a run")

@@ -82,7 +82,8 @@ def training_cmd(
             if not (run / "config.json").is_file():
                 raise DvloInputError(run, "--curves needs the run's config.json (is this a `dvlo train` run folder?)")
         if processes and len(processes) != len(runs):
-            raise DvloInputError(runs[-1], f"{len(processes)} --processes for {len(runs)} run folders (give one per run)")
+            raise DvloInputError(runs[-1], f"{len(processes)} --processes for {len(runs)} run folders "
+                                 "(give one per run)")
         plot_learning_curves(runs, out, title=title, processes=processes or None)
     else:
         plot_training_log(logs, out, title=title, phase_names=[r.name for r in runs])
