@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 from dvlo.train.config import TrainConfig, run_processes
+from dvlo.train.logger import training_hours
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -29,12 +30,7 @@ def read_run(folder: Path) -> dict:
     cfg, per_step = config["train"], config["train"]["batch_size"] * run_processes(config)
     with open(folder / "log.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    hours, last = 0.0, 0
-    for r in rows:
-        if r.get("pairs_per_s"):
-            step = int(r["step"])
-            hours += (step - last) * per_step / float(r["pairs_per_s"]) / 3600
-            last = step
+    hours = training_hours(rows, per_step)[-1]
     val = [(int(r["epoch"]), float(r["val_t_rel"]), r.get("val_rpe_t") or None, r.get("val_rpe_r") or None)
            for r in rows if r.get("val_t_rel")]
     steps = max(int(r["step"]) for r in rows)

@@ -67,10 +67,10 @@ def test_learning_curves_compare_runs_in_their_own_colours(tmp_path):
             if step % 50 == 0:
                 log.log(step, {"val_t_rel": 20.0 - step / 10, "val_rpe_t": 0.3 - step / 1000})
         log.close()
-    assert _validation_curve(tmp_path / "a")["kpairs"] == [0.4, 0.8]
-    assert _validation_curve(tmp_path / "b")["kpairs"] == [0.8, 1.6]
-    assert np.allclose(_validation_curve(tmp_path / "b")["hours"], [100 / 3600, 200 / 3600])  # 16 a step at 8/s
-    assert _validation_curve(tmp_path / "a", processes=2)["kpairs"] == [0.8, 1.6]  # --processes overrides
+    assert _validation_curve(tmp_path / "a")[1]["kpairs"] == [0.4, 0.8]
+    assert _validation_curve(tmp_path / "b")[1]["kpairs"] == [0.8, 1.6]
+    assert np.allclose(_validation_curve(tmp_path / "b")[1]["hours"], [100 / 3600, 200 / 3600])  # 16 a step at 8/s
+    assert _validation_curve(tmp_path / "a", processes=2)[1]["kpairs"] == [0.8, 1.6]  # --processes overrides
 
     plot_learning_curves([tmp_path / "a", tmp_path / "b"], tmp_path / "both.png")
     png = np.asarray(Image.open(tmp_path / "both.png").convert("RGB")).astype(int)

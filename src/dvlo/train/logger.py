@@ -63,3 +63,17 @@ class RunLogger:
     def close(self) -> None:
         if self._tb is not None:
             self._tb.close()
+
+
+def training_hours(rows: list[dict], pairs_per_step: int) -> list[float]:
+    """A run's log.csv rows (as `csv.DictReader` reads them) -> the hours of training up to each row: each logged
+    pairs/s covers the steps since the one logged before it, so validation passes are not counted."""
+    hours, last, clock = [], 0, 0.0
+    for r in rows:
+        step = int(float(r["step"]))
+        if r.get("pairs_per_s"):
+            clock += (step - last) * pairs_per_step / float(r["pairs_per_s"]) / 3600.0
+            last = step
+        hours.append(clock)
+    return hours
+

@@ -4,10 +4,12 @@ terms per level and validation t_rel / r_rel."""
 from __future__ import annotations
 
 import csv
+import json
 from pathlib import Path
 
 from dvlo.fileio import atomic_path
 from dvlo.train.config import run_processes
+from dvlo.train.logger import training_hours
 
 
 def _column(rows: list[dict], key: str) -> tuple[list[float], list[float]]:
@@ -66,29 +68,23 @@ def plot_training_log(log_csvs: str | Path | list[str | Path], out_png: str | Pa
         fig.savefig(tmp, dpi=100)
 
 
-def _validation_curve(run_dir: Path, processes: int | None = None) -> dict[str, list[float]]:
-    """One run folder's validation rows against its effort: pairs seen (thousands), training hours (the sum of the
-    logged intervals: validation time left out), pooled RPE m and mean t_rel %. `processes` overrides the run's
-    recorded DDP processes."""
-    import json
-
+def _validation_curve(run_dir: Path, processes: int | None = None) -> tuple[int, dict[str, list[float]]]:
+    """One run folder -> its DDP processes (as recorded, or `processes`) and its validation rows against its
+    effort: pairs seen (thousands), training hours (`training_hours`: validation time left out), pooled RPE m and
+    mean t_rel %."""
     config = json.loads((run_dir / "config.json").read_text())
-    per_step = config["train"]["batch_size"] * (processes or run_processes(config))
+    n = processes or run_processes(config)
+    per_step = config["train"]["batch_size"] * n
     with (run_dir / "log.csv").open(newline="") as f:
         rows = [r for r in csv.DictReader(f) if r.get("step")]
     curve: dict[str, list[float]] = {"kpairs": [], "hours": [], "rpe": [], "t_rel": []}
-    last_step, clock = 0, 0.0
-    for r in rows:
-        step = int(float(r["step"]))
-        if r.get("pairs_per_s"):  # the interval since the last logged rate
-            clock += (step - last_step) * per_step / float(r["pairs_per_s"]) / 3600.0
-            last_step = step
+    for r, clock in zip(rows, training_hours(rows, per_step)):
         if r.get("val_rpe_t") or r.get("val_t_rel"):
-            curve["kpairs"].append(step * per_step / 1000.0)
+            curve["kpairs"].append(int(float(r["step"])) * per_step / 1000.0)
             curve["hours"].append(clock)
             curve["rpe"].append(float(r["val_rpe_t"]) if r.get("val_rpe_t") else float("nan"))
             curve["t_rel"].append(float(r["val_t_rel"]) if r.get("val_t_rel") else float("nan"))
-    return curve
+    return n, curve
 
 
 def plot_learning_curves(run_dirs: list[str | Path], out_png: str | Path, title: str = "",
@@ -101,13 +97,10 @@ def plot_learning_curves(run_dirs: list[str | Path], out_png: str | Path, title:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    import json
-
     runs = [Path(r) for r in run_dirs]
     if processes is not None and len(processes) != len(runs):
         raise ValueError(f"{len(processes)} process counts for {len(runs)} runs")
-    procs = processes or [run_processes(json.loads((r / "config.json").read_text())) for r in runs]
-    curves = [_validation_curve(r, n) for r, n in zip(runs, procs)]
+    procs, curves = zip(*(_validation_curve(r, processes[i] if processes else None) for i, r in enumerate(runs)))
     one = len(runs) == 1
     fig = Figure(figsize=(12, 4.2), layout="constrained")
     FigureCanvasAgg(fig)
